@@ -1,0 +1,173 @@
+"""`curate`: the command line. Each command parses its flags, builds its config, and calls one function."""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import click
+from rich.console import Console
+from rich.table import Table
+
+console = Console(stderr=True)
+
+
+class ListingCommand(click.Command):
+    """A command whose 'no such option' error lists the options it does have."""
+
+    def make_context(self, info_name, args, parent=None, **extra):
+        try:
+            return super().make_context(info_name, args, parent=parent, **extra)
+        except click.NoSuchOption as exc:
+            allowed = sorted(o for p in self.params for o in getattr(p, "opts", []) if o.startswith("-"))
+            exc.message = f"{exc.message}\nAllowed options: {', '.join(allowed)}"
+            raise
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+def main() -> None:
+    """Curate public depth datasets into point-map shards for monocular metric-geometry training."""
+
+
+@main.command(cls=ListingCommand)
+@click.option("--source", required=True, help="Adapter name (see `curate sources`) or a dotted module path.")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Run directory to write.")
+@click.option("--root", default=None, help="Source root (native layout). Default: source.root of the config.")
+@click.option("--limit", type=int, default=None, help="At most N samples, shared evenly over the tasks.")
+@click.option("--workers", type=int, default=min(4, os.cpu_count() or 1), show_default=True,
+              help="Parallel worker processes (1 = run in this process).")
+@click.option("--strict", is_flag=True, help="Stop at the first error row and exit non-zero naming the key.")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False, exists=True),
+              help="TOML file of overrides (above configs/<source>.toml, below --set).")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+              help="Override one config key, e.g. --set synthetic.seed=3 (repeatable; last wins).")
+@click.option("--force", is_flag=True, help="Start over if --out holds a run made with another config.")
+def run(source, out, root, limit, workers, strict, config_file, sets, force) -> None:
+    """Turn a source into manifests, shards, an index and stats under --out.
+
+    A rerun of the same command skips the tasks already done (their `_done` markers) and redoes the rest.
+    """
+    from curate import config as config_module
+    from curate.executor import TaskFailures
+    from curate.run import RunDirError, StrictError
+    from curate.run import run as run_pipeline
+
+    try:
+        cfg = config_module.resolve(source, out, root=root, limit=limit, workers=workers, strict=strict,
+                                    config_file=config_file, sets=sets)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+    started = time.perf_counter()
+    try:
+        with _progress() as (advance, task_done):
+            stats = run_pipeline(cfg, force=force, progress=advance, on_task_done=task_done)
+    except StrictError as exc:
+        console.print(f"[bold red]strict:[/] error at key [bold]{exc.key}[/]: {exc.reason}")
+        sys.exit(3)
+    except (RunDirError, config_module.ConfigError) as exc:
+        raise click.UsageError(str(exc)) from None
+    except TaskFailures as exc:
+        console.print(f"[bold red]{exc}[/]")
+        sys.exit(4)
+    _print_summary(cfg, stats, time.perf_counter() - started)
+
+
+class _progress:
+    """A rich progress bar over samples and tasks; yields (advance(n), task_done(marker)) callbacks."""
+
+    def __enter__(self):
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.progress = Progress(TextColumn("[bold]curate run"), BarColumn(), TextColumn("{task.description}"),
+                                 TimeElapsedColumn(), console=console, transient=False)
+        self.progress.__enter__()
+        self.samples, self.tasks, self.started = 0, 0, time.perf_counter()
+        self.bar = self.progress.add_task("starting", total=None)
+        return self.advance, self.task_done
+
+    def _update(self) -> None:
+        rate = self.samples / max(time.perf_counter() - self.started, 1e-9)
+        self.progress.update(self.bar, description=f"{self.samples} samples · {self.tasks} tasks · {rate:.1f}/s")
+
+    def advance(self, n: int) -> None:
+        self.samples += n
+        self._update()
+
+    def task_done(self, marker: dict) -> None:
+        self.tasks += 1
+        self._update()
+
+    def __exit__(self, *exc):
+        return self.progress.__exit__(*exc)
+
+
+def _print_summary(cfg, stats: dict, seconds: float) -> None:
+    table = Table(title=f"curate run → {cfg.out}", title_justify="left")
+    for column in ("source", "seen", "kept", "dropped", "error", "top reasons"):
+        table.add_column(column, justify="left" if column in ("source", "top reasons") else "right")
+    for source, entry in stats["by_source"].items():
+        reasons = {**entry["dropped_reasons"], **entry["error_reasons"]}
+        top = ", ".join(f"{k} {v}" for k, v in list(reasons.items())[:3]) or "-"
+        table.add_row(source, *(str(entry[k]) for k in ("seen", "kept", "dropped", "error")), top)
+    out = Console()
+    out.print(table)
+    totals = stats["totals"]
+    out.print(
+        f"{totals['seen']} samples in {seconds:.1f} s ({totals['seen'] / max(seconds, 1e-9):.1f}/s); "
+        f"{stats['shards']} shards, {stats['shard_bytes'] / 1e6:.1f} MB; tasks {stats['tasks_done']}/"
+        f"{stats['tasks_planned']} done ({stats['skipped_tasks']} already done before this run)"
+    )
+    bins = " ".join(f"{k}°:{v}" for k, v in stats["focal_bins"].items())
+    out.print(f"horizontal FOV of kept samples: {bins or '-'}")
+    out.print(f"manifests: {cfg.out}/manifests   shards: {cfg.out}/shards   index: {cfg.out}/index.json   "
+              f"stats: {cfg.out}/stats.json")
+
+
+@main.command(cls=ListingCommand)
+def sources() -> None:
+    """List the adapters with their facts and options (set with --set NAME.OPTION=VALUE)."""
+    import adapters
+    from curate.config import source_defaults_file
+
+    for name in sorted(adapters.SOURCES):
+        adapter = adapters.get(name)
+        facts = source_defaults_file(name)
+        options = {**adapter.OPTIONS, **{k.split(".", 1)[1]: v for k, v in facts.items() if k.startswith(f"{name}.")}}
+        click.secho(name, bold=True)
+        click.echo(f"  label type {facts.get('source.label_type', '?')}, metric {facts.get('source.metric', '?')}, "
+                   f"domain {facts.get('source.domain', '?')}, depth range {facts.get('source.depth_range', '?')} m")
+        if facts.get("source.notes"):
+            click.echo(f"  {facts['source.notes']}")
+        for key, value in options.items():
+            click.echo(f"  --set {name}.{key}={_as_flag_value(value)}")
+
+
+def _as_flag_value(value) -> str:
+    """A value written the way --set reads it back."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, list):
+        return ",".join(str(v) for v in value)
+    return str(value)
+
+
+@main.command(cls=ListingCommand)
+@click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--key", required=True, help="Sample key, e.g. synthetic/room_0000/cam0/000000.")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Folder to write into.")
+@click.option("--world", is_flag=True, help="Write the point cloud in world coordinates (when the pose is known).")
+def inspect(run_dir, key, out, world) -> None:
+    """Write one sample's RGB, colourised depth, PLY point cloud and meta so a person can look at it."""
+    from curate.inspect import InspectError, export
+
+    try:
+        written = export(run_dir, key, out, world=world)
+    except InspectError as exc:
+        raise click.UsageError(str(exc)) from None
+    for path in written:
+        click.echo(path)
+
+
+if __name__ == "__main__":
+    main()

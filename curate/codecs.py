@@ -1,0 +1,151 @@
+"""Encoders and decoders of every stored field. Nothing here unpickles; every decoder checks what it reads.
+
+- RGB: JPEG (quality given) or PNG, RGB channel order on both sides (OpenCV's BGR is converted here, once).
+- Depth: OpenEXR with one channel ``Z``, ZIP compression, half float by default or float32 on request.
+  NaN (unknown) and +inf (sky) are stored as themselves. A finite value that half cannot hold (above 65504)
+  is an error, never a silent saturation to +inf (which would read back as sky).
+- Meta: JSON, numpy-aware (arrays → nested lists, numpy scalars → numbers), keys sorted, so that the same
+  sample always gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from typing import Any
+
+import numpy as np
+
+HALF_MAX = 65504.0
+DEPTH_PRECISIONS = ("half", "float32")
+RGB_FORMATS = ("jpg", "png")
+
+
+class CodecError(ValueError):
+    """A field could not be encoded or decoded; the message says which and why."""
+
+
+# ---------------------------------------------------------------------------------------------------- rgb
+
+
+def encode_rgb(rgb: np.ndarray, fmt: str = "jpg", quality: int = 95) -> bytes:
+    """uint8 H×W×3 RGB → JPEG or PNG bytes."""
+    import cv2
+
+    if fmt not in RGB_FORMATS:
+        raise CodecError(f"rgb format {fmt!r} is not one of {', '.join(RGB_FORMATS)}")
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise CodecError(f"rgb must be uint8 H×W×3, got {rgb.dtype} {rgb.shape}")
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if fmt == "jpg" else [cv2.IMWRITE_PNG_COMPRESSION, 3]
+    ok, buf = cv2.imencode("." + fmt, bgr, params)
+    if not ok:
+        raise CodecError(f"OpenCV could not encode a {rgb.shape} image as {fmt}")
+    return buf.tobytes()
+
+
+def decode_rgb(data: bytes) -> np.ndarray:
+    """JPEG or PNG bytes → uint8 H×W×3 RGB. Grey images are expanded; alpha is dropped."""
+    import cv2
+
+    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if arr is None:
+        raise CodecError(f"not a decodable JPEG/PNG image ({len(data)} bytes)")
+    return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
+
+
+def read_image_file(path: str) -> np.ndarray:
+    """Read an image file as it is stored (any bit depth, channels), without conversion; RGB order if colour."""
+    import cv2
+
+    with open(path, "rb") as f:
+        data = f.read()
+    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if arr is None:
+        raise CodecError(f"{path}: not a decodable image ({len(data)} bytes)")
+    if arr.ndim == 3 and arr.shape[2] >= 3:
+        arr = np.ascontiguousarray(arr[..., 2::-1])
+    return arr
+
+
+# -------------------------------------------------------------------------------------------------- depth
+
+
+def encode_depth_exr(depth: np.ndarray, precision: str = "half") -> bytes:
+    """H×W depth → single-channel ``Z`` OpenEXR bytes (ZIP). NaN and +inf are kept exactly."""
+    import OpenEXR
+
+    if precision not in DEPTH_PRECISIONS:
+        raise CodecError(f"depth precision {precision!r} is not one of {', '.join(DEPTH_PRECISIONS)}")
+    if depth.ndim != 2:
+        raise CodecError(f"depth must be H×W, got shape {depth.shape}")
+    depth = np.asarray(depth, dtype=np.float32)
+    if precision == "half":
+        finite = np.isfinite(depth)
+        largest = max(np.max(depth, where=finite, initial=0.0), -np.min(depth, where=finite, initial=0.0))
+        if largest > HALF_MAX:
+            raise CodecError(
+                f"depth value {float(largest):g} exceeds half float's maximum {HALF_MAX:g}; "
+                "store it as float32 (--set shard.depth_precision=float32) or clip it to the source's range"
+            )
+        pixels = depth.astype(np.float16)
+    else:
+        pixels = depth
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    buf = io.BytesIO()
+    OpenEXR.File(header, {"Z": np.ascontiguousarray(pixels)}).write(buf)
+    return buf.getvalue()
+
+
+def decode_depth_exr(data: bytes | str, channel: str | None = None) -> np.ndarray:
+    """OpenEXR bytes (or a file path) → float32 H×W. Reads ``Z``, or ``channel``, or the only channel."""
+    import OpenEXR
+
+    try:
+        source = data if isinstance(data, str) else io.BytesIO(data)
+        channels = OpenEXR.File(source, separate_channels=True).channels()
+    except Exception as exc:  # OpenEXR raises bare RuntimeErrors
+        raise CodecError(f"not a readable OpenEXR file: {exc}") from exc
+    name = channel or ("Z" if "Z" in channels else None)
+    if name is None:
+        if len(channels) != 1:
+            raise CodecError(f"EXR has channels {sorted(channels)}; say which one holds depth")
+        name = next(iter(channels))
+    if name not in channels:
+        raise CodecError(f"EXR has no channel {name!r} (has {sorted(channels)})")
+    pixels = channels[name].pixels
+    if pixels.ndim != 2:
+        raise CodecError(f"EXR channel {name!r} has shape {pixels.shape}, expected H×W")
+    return pixels.astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------------- meta
+
+
+def _to_json(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
+def encode_json(obj: Any) -> bytes:
+    """A JSON document with sorted keys and numpy arrays/scalars as plain lists/numbers (UTF-8)."""
+    return json.dumps(obj, default=_to_json, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode()
+
+
+def decode_json(data: bytes) -> Any:
+    """JSON bytes → Python objects (dicts, lists, numbers, strings; NaN/Infinity accepted)."""
+    try:
+        return json.loads(data)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CodecError(f"not valid JSON: {exc}") from exc
+
+
+def load_npy(path: str) -> np.ndarray:
+    """Read a ``.npy`` array without ever unpickling (object arrays are refused)."""
+    try:
+        return np.load(path, allow_pickle=False)
+    except ValueError as exc:
+        raise CodecError(f"{path}: refused to load (pickled or not a plain .npy array): {exc}") from exc

@@ -1,0 +1,108 @@
+"""Running tasks: in this process (one worker) or in a process pool, with progress and fail-fast strictness.
+
+Workers are started with ``spawn`` (no inherited threads or locks) and report progress through a queue. A task
+that raises does not stop the others; its error is collected and the run reports it (it has no ``_done`` marker,
+so the next run of the same command redoes it). A `StrictError` stops the whole run at once.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+_PROGRESS_QUEUE = None
+
+
+class TaskFailures(RuntimeError):
+    """Some tasks raised; ``failures`` maps task id to the error text."""
+
+    def __init__(self, failures: dict[int, str]) -> None:
+        lines = "\n".join(f"  task {t}: {msg}" for t, msg in sorted(failures.items()))
+        super().__init__(f"{len(failures)} task(s) failed (rerun the same command to retry them):\n{lines}")
+        self.failures = failures
+
+
+def _init_worker(progress_queue) -> None:
+    global _PROGRESS_QUEUE
+    _PROGRESS_QUEUE = progress_queue
+
+
+def _report(n: int) -> None:
+    _PROGRESS_QUEUE.put(n)
+
+
+def _call(fn: Callable, cfg_dict: dict, task: dict) -> dict:
+    return fn(cfg_dict, task, progress=_report)
+
+
+def run_tasks(
+    fn: Callable,
+    cfg_dict: dict,
+    tasks: list[dict],
+    workers: int,
+    *,
+    progress: Callable[[int], None] | None = None,
+    on_done: Callable[[dict], None] | None = None,
+) -> list[dict]:
+    """Run ``fn(cfg_dict, task, progress=…)`` for every task; returns the markers in completion order."""
+    from curate.run import StrictError
+
+    progress = progress or (lambda n: None)
+    on_done = on_done or (lambda marker: None)
+    markers: list[dict] = []
+    failures: dict[int, str] = {}
+    if workers == 1 or len(tasks) <= 1:
+        for task in tasks:
+            try:
+                markers.append(fn(cfg_dict, task, progress=progress))
+            except StrictError:
+                raise
+            except Exception as exc:
+                failures[task["task"]] = f"{type(exc).__name__}: {exc}"
+                continue
+            on_done(markers[-1])
+    else:
+        _run_pool(fn, cfg_dict, tasks, workers, progress, on_done, markers, failures)
+    if failures:
+        raise TaskFailures(failures)
+    return markers
+
+
+def _run_pool(fn, cfg_dict, tasks, workers, progress, on_done, markers, failures) -> None:
+    from curate.run import StrictError
+
+    ctx = mp.get_context("spawn")
+    progress_queue = ctx.Queue()
+    with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=ctx, initializer=_init_worker,
+                             initargs=(progress_queue,)) as pool:
+        futures = {pool.submit(_call, fn, cfg_dict, task): task for task in tasks}
+        pending = set(futures)
+        try:
+            while pending:
+                finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                _drain(progress_queue, progress)
+                for future in finished:
+                    task = futures[future]
+                    try:
+                        markers.append(future.result())
+                    except StrictError:
+                        raise
+                    except Exception as exc:
+                        failures[task["task"]] = f"{type(exc).__name__}: {exc}"
+                        continue
+                    on_done(markers[-1])
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        finally:
+            _drain(progress_queue, progress)
+
+
+def _drain(progress_queue, progress) -> None:
+    while True:
+        try:
+            progress(progress_queue.get_nowait())
+        except queue.Empty:
+            return

@@ -1,0 +1,236 @@
+"""Camera geometry in numpy, in the conventions of `curate.sample`.
+
+- Pixel (row i, column j) has its centre at u = j, v = i (OpenCV).
+- Camera axes: x right, y down, z forward. Depth is planar z; ``NaN`` = unknown, ``+inf`` = sky.
+- K is a 3×3 pinhole matrix in pixels; "normalised" K divides the first row by the width and the second by the
+  height (MoGe's ``meta.json`` convention), so the principal point of a centred camera is (0.5, 0.5) minus half a
+  pixel.
+- Resizing an image by (sx, sy) maps fx → sx·fx and cx → sx·(cx + 0.5) − 0.5 (pixel edges scale, centres
+  follow); cropping at (x0, y0) maps cx → cx − x0, cy → cy − y0.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+# ----------------------------------------------------------------------------------------------------- rays
+
+
+def pixel_grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel-centre coordinates (u, v), each H×W float64: u = column, v = row."""
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    return u, v
+
+
+def ray_directions(intrinsics: np.ndarray, height: int, width: int, *, unit: bool = False) -> np.ndarray:
+    """H×W×3 camera-frame ray through each pixel centre: K⁻¹[u, v, 1] (z = 1), or unit length if ``unit``."""
+    u, v = pixel_grid(height, width)
+    fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
+    rays = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1)
+    if unit:
+        rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    return rays
+
+
+def depth_to_points(depth: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """H×W planar depth → H×W×3 camera-frame points (float64). NaN stays NaN; +inf gives ±inf/NaN entries."""
+    rays = ray_directions(intrinsics, *depth.shape)
+    with np.errstate(invalid="ignore"):
+        return rays * depth[..., None].astype(np.float64)
+
+
+def points_to_depth(points: np.ndarray) -> np.ndarray:
+    """Camera-frame points (…×3) → planar depth (their z)."""
+    return points[..., 2]
+
+
+def depth_to_ray_distance(depth: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """Planar z → distance from the camera centre along each pixel's ray (same dtype as ``depth``)."""
+    norm = np.linalg.norm(ray_directions(intrinsics, *depth.shape), axis=-1)
+    return (depth * norm).astype(depth.dtype)
+
+
+def ray_distance_to_depth(distance: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """Distance from the camera centre along each pixel's ray → planar z (same dtype as ``distance``)."""
+    norm = np.linalg.norm(ray_directions(intrinsics, *distance.shape), axis=-1)
+    return (distance / norm).astype(distance.dtype)
+
+
+def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4×4 rigid transform to …×3 points."""
+    return points @ transform[:3, :3].T + transform[:3, 3]
+
+
+# ----------------------------------------------------------------------------------------------- intrinsics
+
+
+def make_intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """A float64 pinhole K."""
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+
+
+def focal_to_fov(focal: float, size: float) -> float:
+    """Field of view in degrees spanned by ``size`` pixels at focal ``focal`` pixels (pixel edges to edges)."""
+    return math.degrees(2.0 * math.atan(size / (2.0 * focal)))
+
+
+def fov_to_focal(fov_deg: float, size: float) -> float:
+    """Focal length in pixels that gives ``fov_deg`` degrees over ``size`` pixels."""
+    return size / (2.0 * math.tan(math.radians(fov_deg) / 2.0))
+
+
+def normalize_intrinsics(intrinsics: np.ndarray, width: int, height: int) -> np.ndarray:
+    """K in pixels → K with row 0 divided by width and row 1 by height (resolution-independent)."""
+    k = intrinsics.astype(np.float64).copy()
+    k[0] /= width
+    k[1] /= height
+    return k
+
+
+def denormalize_intrinsics(normalized: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Inverse of `normalize_intrinsics`."""
+    k = normalized.astype(np.float64).copy()
+    k[0] *= width
+    k[1] *= height
+    return k
+
+
+def focal_summary(intrinsics: np.ndarray, width: int, height: int) -> dict[str, float]:
+    """The focal length in the three forms the project reports: pixels, fx/width, horizontal FOV (degrees)."""
+    fx, fy = float(intrinsics[0, 0]), float(intrinsics[1, 1])
+    return {
+        "fx": fx,
+        "fy": fy,
+        "cx": float(intrinsics[0, 2]),
+        "cy": float(intrinsics[1, 2]),
+        "fx_norm": fx / width,
+        "hfov_deg": focal_to_fov(fx, width),
+        "vfov_deg": focal_to_fov(fy, height),
+    }
+
+
+def resize_intrinsics(intrinsics: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """K of an image resized by factors (sx, sy): f → s·f, c → s·(c + 0.5) − 0.5."""
+    k = intrinsics.astype(np.float64).copy()
+    k[0, 0] *= sx
+    k[1, 1] *= sy
+    k[0, 2] = sx * (k[0, 2] + 0.5) - 0.5
+    k[1, 2] = sy * (k[1, 2] + 0.5) - 0.5
+    return k
+
+
+def crop_intrinsics(intrinsics: np.ndarray, x0: int, y0: int) -> np.ndarray:
+    """K of the crop whose top-left pixel is (column x0, row y0) of the original."""
+    k = intrinsics.astype(np.float64).copy()
+    k[0, 2] -= x0
+    k[1, 2] -= y0
+    return k
+
+
+def resize(
+    rgb: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Resize rgb (area/linear) and depth (nearest: depth is never interpolated across edges), updating K."""
+    import cv2
+
+    h0, w0 = depth.shape
+    shrinking = width < w0 and height < h0
+    rgb_out = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)
+    depth_out = cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST_EXACT)
+    return rgb_out, depth_out, resize_intrinsics(intrinsics, width / w0, height / h0)
+
+
+def crop(
+    rgb: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, x0: int, y0: int, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Crop a window of width×height whose top-left pixel is (x0, y0), updating K."""
+    h0, w0 = depth.shape
+    if x0 < 0 or y0 < 0 or x0 + width > w0 or y0 + height > h0:
+        raise ValueError(f"crop ({x0}, {y0}, {width}×{height}) is outside the {w0}×{h0} image")
+    window = (slice(y0, y0 + height), slice(x0, x0 + width))
+    return rgb[window].copy(), depth[window].copy(), crop_intrinsics(intrinsics, x0, y0)
+
+
+# ----------------------------------------------------------------------------------------------- projection
+
+
+def project_points(points: np.ndarray, intrinsics: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera-frame N×3 points → (u, v, z): pixel coordinates of their images and their planar depth."""
+    z = points[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = intrinsics[0, 0] * points[:, 0] / z + intrinsics[0, 2]
+        v = intrinsics[1, 1] * points[:, 1] / z + intrinsics[1, 2]
+    return u, v, z
+
+
+def splat_depth(
+    u: np.ndarray, v: np.ndarray, z: np.ndarray, height: int, width: int, *, min_depth: float = 1e-6
+) -> np.ndarray:
+    """Sparse H×W depth from points at pixel positions (u, v) with depth z: nearest point wins per pixel.
+
+    A point lands in the pixel whose centre is nearest (round u, v); points behind the camera
+    (z < ``min_depth``), non-finite, or outside the image are dropped. Pixels with no point are NaN.
+    """
+    cols = np.floor(u + 0.5)
+    rows = np.floor(v + 0.5)
+    keep = np.isfinite(z) & (z >= min_depth) & np.isfinite(cols) & np.isfinite(rows)
+    keep &= (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
+    flat = rows[keep].astype(np.int64) * width + cols[keep].astype(np.int64)
+    zk = z[keep]
+    order = np.lexsort((zk, flat))  # by pixel, then nearest first
+    flat, zk = flat[order], zk[order]
+    first = np.ones(flat.shape, dtype=bool)
+    first[1:] = flat[1:] != flat[:-1]
+    depth = np.full(height * width, np.nan, dtype=np.float32)
+    depth[flat[first]] = zk[first]
+    return depth.reshape(height, width)
+
+
+def project_to_depth(points: np.ndarray, intrinsics: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Z-buffered projection of camera-frame N×3 points into a sparse H×W planar depth map (NaN = no point)."""
+    u, v, z = project_points(points, intrinsics)
+    return splat_depth(u, v, z, height, width)
+
+
+# ------------------------------------------------------------------------------------------- undistortion
+
+
+def undistort_image(
+    image: np.ndarray,
+    intrinsics: np.ndarray,
+    distortion: np.ndarray,
+    new_intrinsics: np.ndarray | None = None,
+    *,
+    nearest: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Resample a distorted image (OpenCV's k1 k2 p1 p2 [k3 …] model) to a pinhole camera.
+
+    Returns (image, K_new). ``K_new`` defaults to the input K (same size). Use ``nearest`` for depth, masks
+    and labels, which must not be interpolated.
+    """
+    import cv2
+
+    h, w = image.shape[:2]
+    k_new = intrinsics.astype(np.float64) if new_intrinsics is None else new_intrinsics.astype(np.float64)
+    map_x, map_y = cv2.initUndistortRectifyMap(
+        intrinsics.astype(np.float64), np.asarray(distortion, np.float64), None, k_new, (w, h), cv2.CV_32FC1
+    )
+    interpolation = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+    border_value = np.nan if image.dtype.kind == "f" else 0
+    out = cv2.remap(image, map_x, map_y, interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=border_value)
+    return out, k_new
+
+
+def undistort_pixels(
+    u: np.ndarray, v: np.ndarray, intrinsics: np.ndarray, distortion: np.ndarray, new_intrinsics: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Move pixel positions measured in the distorted image to where they fall in the undistorted one."""
+    import cv2
+
+    pts = np.stack([u, v], axis=-1).reshape(-1, 1, 2).astype(np.float64)
+    out = cv2.undistortPoints(
+        pts, intrinsics.astype(np.float64), np.asarray(distortion, np.float64), P=new_intrinsics
+    )
+    return out[:, 0, 0].reshape(np.shape(u)), out[:, 0, 1].reshape(np.shape(v))

@@ -1,0 +1,147 @@
+"""The shard format, both directions. A shard is a plain WebDataset tar: one member per field, grouped by key.
+
+Members of one sample, consecutive and in this order:
+
+- ``KEY.rgb.jpg`` (or ``KEY.rgb.png`` when lossless is configured): RGB image.
+- ``KEY.depth.exr``: planar depth, single channel ``Z``, half (default) or float32, ZIP; NaN = unknown,
+  +inf = sky.
+- ``KEY.meta.json``: every other schema field under its name (``intrinsics`` 3×3 in pixels, ``cam_to_world``
+  4×4 or null, ``gravity`` or null, ``label_type``, ``metric``, ``source``, ``scene``, ``domain``, ``lineage``),
+  plus ``width``, ``height``, ``key``, and whatever the run adds (filter ``scores``, sampling ``weight``).
+
+Keys contain no dots, so WebDataset's "key = name up to the first dot of the basename" rule recovers them.
+Readers decode only through `curate.codecs`: an unknown extension is an error, nothing is unpickled.
+"""
+
+from __future__ import annotations
+
+import tarfile
+from collections.abc import Iterator
+from typing import IO, Any
+
+import numpy as np
+
+from curate.codecs import decode_depth_exr, decode_json, decode_rgb, encode_depth_exr, encode_json, encode_rgb
+from curate.sample import Sample
+
+EXTENSIONS = ("rgb.jpg", "rgb.png", "depth.exr", "meta.json")
+REQUIRED = ("depth.exr", "meta.json")
+
+
+class ShardFormatError(ValueError):
+    """A shard member or sample that does not follow the format; the message names the shard and key."""
+
+
+def encode_sample(
+    sample: Sample,
+    *,
+    rgb_format: str = "jpg",
+    jpeg_quality: int = 95,
+    depth_precision: str = "half",
+    extra_meta: dict[str, Any] | None = None,
+) -> list[tuple[str, bytes]]:
+    """(member name, bytes) of one sample, in the format's order."""
+    meta = {
+        "key": sample.key,
+        "width": sample.width,
+        "height": sample.height,
+        "intrinsics": sample.intrinsics,
+        "cam_to_world": sample.cam_to_world,
+        "gravity": sample.gravity,
+        "label_type": sample.label_type,
+        "metric": bool(sample.metric),
+        "source": sample.source,
+        "scene": sample.scene,
+        "domain": sample.domain,
+        "lineage": sample.lineage,
+        "depth_precision": depth_precision,
+        **(extra_meta or {}),
+    }
+    return [
+        (f"{sample.key}.rgb.{rgb_format}", encode_rgb(sample.rgb, rgb_format, jpeg_quality)),
+        (f"{sample.key}.depth.exr", encode_depth_exr(sample.depth, depth_precision)),
+        (f"{sample.key}.meta.json", encode_json(meta)),
+    ]
+
+
+def _matrix(value: Any, shape: tuple[int, ...]) -> np.ndarray | None:
+    if value is None:
+        return None
+    array = np.asarray(value, dtype=np.float64)
+    if array.shape != shape:
+        raise ValueError(f"expected shape {shape}, got {array.shape}")
+    return array
+
+
+def decode_sample(members: dict[str, bytes], *, shard: str = "?", key: str = "?") -> tuple[Sample, dict]:
+    """Fields of one sample (extension → bytes) → (Sample, the whole meta dict)."""
+    unknown = sorted(set(members) - set(EXTENSIONS))
+    if unknown:
+        raise ShardFormatError(f"{shard}: {key}: unknown member extension(s) {unknown}; allowed {EXTENSIONS}")
+    missing = [ext for ext in REQUIRED if ext not in members]
+    rgb_ext = "rgb.jpg" if "rgb.jpg" in members else "rgb.png"
+    if rgb_ext not in members:
+        missing.append("rgb.jpg|rgb.png")
+    if missing:
+        raise ShardFormatError(f"{shard}: {key}: missing member(s) {missing}")
+    try:
+        meta = decode_json(members["meta.json"])
+        sample = Sample(
+            key=meta["key"],
+            rgb=decode_rgb(members[rgb_ext]),
+            depth=decode_depth_exr(members["depth.exr"]),
+            intrinsics=_matrix(meta["intrinsics"], (3, 3)),
+            label_type=meta["label_type"],
+            metric=bool(meta["metric"]),
+            source=meta["source"],
+            scene=meta["scene"],
+            domain=meta["domain"],
+            cam_to_world=_matrix(meta.get("cam_to_world"), (4, 4)),
+            gravity=_matrix(meta.get("gravity"), (3,)),
+            lineage=meta.get("lineage", {}),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ShardFormatError(f"{shard}: {key}: cannot decode: {exc}") from exc
+    if sample.key != key and key != "?":
+        raise ShardFormatError(f"{shard}: member key {key!r} does not match meta key {sample.key!r}")
+    return sample, meta
+
+
+def split_member_name(name: str) -> tuple[str, str]:
+    """``a/b/c.depth.exr`` → (``a/b/c``, ``depth.exr``): the key ends at the first dot of the basename."""
+    directory, _, base = name.rpartition("/")
+    stem, dot, ext = base.partition(".")
+    if not dot:
+        raise ShardFormatError(f"member {name!r} has no extension")
+    return (f"{directory}/{stem}" if directory else stem), ext
+
+
+def iter_shard_members(fileobj: IO[bytes], shard: str = "?") -> Iterator[tuple[str, dict[str, bytes]]]:
+    """Stream a tar (never seeking) and yield (key, {extension: bytes}) for each run of members of one key."""
+    current_key: str | None = None
+    fields: dict[str, bytes] = {}
+    try:
+        with tarfile.open(fileobj=fileobj, mode="r|") as tar:
+            for info in tar:
+                if not info.isfile():
+                    continue
+                key, ext = split_member_name(info.name)
+                if key != current_key and current_key is not None:
+                    yield current_key, fields
+                    fields = {}
+                current_key = key
+                if ext in fields:
+                    raise ShardFormatError(f"{shard}: {key}: member {ext} appears twice")
+                data = tar.extractfile(info)
+                fields[ext] = data.read() if data is not None else b""
+    except (tarfile.TarError, EOFError, OSError) as exc:
+        raise ShardFormatError(f"{shard}: truncated or corrupt tar after key {current_key!r}: {exc}") from exc
+    if current_key is not None:
+        yield current_key, fields
+
+
+def iter_shard(path: str) -> Iterator[tuple[Sample, dict]]:
+    """Decoded (Sample, meta) of every sample in a shard file, in stored order."""
+    with open(path, "rb") as f:
+        for key, members in iter_shard_members(f, shard=path):
+            yield decode_sample(members, shard=path, key=key)

@@ -1,0 +1,98 @@
+import math
+
+import numpy as np
+import pytest
+
+from adapters import synthetic
+from curate.geometry import depth_to_points, focal_to_fov, make_intrinsics, transform_points
+
+SMALL = {**synthetic.OPTIONS, "resolutions": ["96x72", "64x48", "72x96"], "scenes": 6, "frames_per_scene": 4}
+
+
+def samples(options=SMALL, units=None):
+    for unit in units or synthetic.list_units("", options):
+        yield from synthetic.read_unit("", unit, options)
+
+
+def test_every_sample_is_valid_and_keys_are_stable():
+    keys = [s.validate().key for s in samples()]
+    assert len(keys) == len(set(keys)) == 24
+    assert keys[0] == "synthetic/room_0000/cam0/000000"
+
+
+def test_same_seed_same_bytes_other_seed_other_scenes():
+    a = list(samples(units=["street_0001"]))
+    b = list(samples(units=["street_0001"]))
+    c = list(samples({**SMALL, "seed": 7}, units=["street_0001"]))
+    assert all(np.array_equal(x.rgb, y.rgb) and np.array_equal(x.depth, y.depth) for x, y in zip(a, b, strict=True))
+    assert not np.array_equal(a[0].intrinsics, c[0].intrinsics)
+
+
+def test_points_lie_on_the_generating_surfaces():
+    for s in samples():
+        scene = synthetic.build_scene(s.scene, SMALL["seed"])
+        valid = np.isfinite(s.depth)
+        points = transform_points(s.cam_to_world, depth_to_points(s.depth, s.intrinsics)[valid])
+        ray_length = np.linalg.norm(points - s.cam_to_world[:3, 3], axis=1)
+        assert (scene.surface_distance(points) / ray_length).max() < 1e-6, s.key
+
+
+def test_a_plane_facing_the_camera_has_constant_depth_independent_of_the_scene_lists():
+    scene = synthetic.Scene("wall", "room", [synthetic.Primitive(
+        "plane", np.ones(3), normal=np.array([1.0, 0.0, 0.0]), offset=7.25)], sky=False)
+    pose = synthetic.look_at(np.array([0.0, 0.0, 1.5]), np.array([1.0, 0.0, 1.5]))
+    k = make_intrinsics(40.0, 40.0, 31.5, 23.5)
+    _, depth = synthetic.render(scene, pose, k, 48, 64, np.random.default_rng(0))
+    assert np.all(depth == np.float32(7.25))
+
+
+def test_pose_is_opencv_and_gravity_points_down_in_the_image():
+    for s in samples(units=["room_0000", "street_0001"]):
+        r = s.cam_to_world[:3, :3]
+        assert np.allclose(r.T @ r, np.eye(3)) and np.linalg.det(r) > 0
+        assert np.allclose(r @ s.gravity, [0, 0, -1])  # world z is up
+        assert s.gravity[1] > 0.5  # a camera held near level sees "down" along +y (image rows)
+
+
+def test_fov_spans_15_to_120_degrees_and_several_resolutions():
+    options = {**SMALL, "scenes": 30, "frames_per_scene": 6, "resolutions": ["16x12", "12x16", "20x10"]}
+    fovs, sizes = [], set()
+    for s in samples(options):
+        fovs.append(focal_to_fov(s.intrinsics[0, 0], s.width))
+        sizes.add((s.width, s.height))
+    assert min(fovs) < 25 and max(fovs) > 110 and 15 <= min(fovs) and max(fovs) <= 120
+    assert len(sizes) == 3
+
+
+def test_sky_only_in_streets_and_no_camera_inside_geometry():
+    for s in samples():
+        finite = s.depth[np.isfinite(s.depth)]
+        assert finite.min() > 0.05, s.key
+        has_sky = np.isposinf(s.depth).any()
+        assert (not has_sky) or s.scene.startswith("street"), s.key
+        assert s.domain == {"room": "indoor", "street": "outdoor", "tabletop": "object"}[s.scene.split("_")[0]]
+
+
+def test_config_facts_match_what_the_adapter_produces():
+    from curate.config import source_defaults_file
+
+    facts = source_defaults_file("synthetic")
+    s = next(samples())
+    assert facts["source.label_type"] == s.label_type and facts["source.metric"] == s.metric
+    lo, hi = facts["source.depth_range"]
+    for s in samples():
+        finite = s.depth[np.isfinite(s.depth)]
+        assert lo <= finite.min() and finite.max() <= hi
+
+
+def test_bad_options_are_named():
+    with pytest.raises(ValueError, match="synthetic.kinds"):
+        synthetic.list_units("", {**SMALL, "kinds": ["cave"]})
+    with pytest.raises(ValueError, match="synthetic.resolutions"):
+        list(synthetic.read_unit("", "room_0000", {**SMALL, "resolutions": ["big"]}))
+
+
+def test_principal_point_is_near_the_centre_and_pixels_are_square():
+    for s in samples():
+        assert s.intrinsics[0, 0] == s.intrinsics[1, 1]
+        assert math.isclose(s.intrinsics[0, 2], (s.width - 1) / 2, abs_tol=0.021 * s.width)

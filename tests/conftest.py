@@ -1,0 +1,44 @@
+"""Shared helpers: small synthetic runs written by the real pipeline into temporary run directories."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from curate.config import resolve
+from curate.run import run
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SMALL = ("synthetic.resolutions=96x72,64x48,72x96", "synthetic.scenes=6", "synthetic.frames_per_scene=3",
+         "run.units_per_task=2")
+
+
+def small_run(out, *sets: str, limit: int | None = None, workers: int = 1, source: str = "synthetic",
+              force: bool = False) -> dict:
+    """Run the real pipeline on a small synthetic corpus; returns the stats."""
+    cfg = resolve(source, str(out), limit=limit, workers=workers, sets=[*SMALL, *sets])
+    return run(cfg, force=force)
+
+
+def run_cli(*args: str, env_extra: dict | None = None, cwd: str | None = None) -> subprocess.CompletedProcess:
+    """Run the `curate` command line in a subprocess (real exit codes and output)."""
+    env = {**os.environ, **(env_extra or {})}
+    return subprocess.run([sys.executable, "-m", "curate.cli", *args], capture_output=True, text=True,
+                          env=env, cwd=cwd or REPO, timeout=600)
+
+
+@pytest.fixture(scope="session")
+def half_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("half") / "RUN"
+    small_run(out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def float_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("float") / "RUN"
+    small_run(out, "shard.depth_precision=float32", "shard.rgb_format=png")
+    return out
