@@ -38,6 +38,7 @@ OPTIONS = {
     "resolutions": ["640x480", "512x384", "480x640", "400x300", "320x240", "640x360"],
     "hfov_range": [15.0, 120.0],
     "kinds": list(KINDS),
+    "textured": True,
 }
 _EPS = 1e-6
 
@@ -240,6 +241,8 @@ def look_at(position: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.n
     forward = target - position
     forward /= np.linalg.norm(forward)
     right = np.cross(forward, [0.0, 0.0, 1.0])
+    if np.linalg.norm(right) < 1e-9:  # looking straight up or down: image "right" along world x
+        right = np.cross(forward, [0.0, -1.0, 0.0])
     right /= np.linalg.norm(right)
     down = np.cross(forward, right)
     c, s = math.cos(roll), math.sin(roll)
@@ -299,8 +302,12 @@ def _screen_window(prim: Primitive, world_to_cam: np.ndarray, k: np.ndarray, h: 
     return slice(r0, max(r0, r1)), slice(c0, max(c0, c1))
 
 
-def render(scene: Scene, pose: np.ndarray, k: np.ndarray, height: int, width: int, rng: np.random.Generator):
-    """Ray-cast the scene: (rgb uint8 H×W×3, planar depth float32 H×W with +inf for sky)."""
+def render(scene: Scene, pose: np.ndarray, k: np.ndarray, height: int, width: int, rng: np.random.Generator,
+           *, textured: bool = True):
+    """Ray-cast the scene: (rgb uint8 H×W×3, planar depth float32 H×W with +inf for sky).
+
+    ``textured=False`` gives plain surfaces (flat colours, face shading, faint noise), like a denoised
+    textureless render."""
     rays_cam = ray_directions(k, height, width)  # z = 1, so the ray parameter t is the planar depth
     rays = np.ascontiguousarray(np.moveaxis(rays_cam @ pose[:3, :3].T, -1, 0))  # 3×H×W, world axes
     origin = pose[:3, 3]
@@ -317,12 +324,12 @@ def render(scene: Scene, pose: np.ndarray, k: np.ndarray, height: int, width: in
         closer = t < best
         best[closer] = t[closer]
         owner[rows, cols][closer] = index
-    rgb = _shade(scene, origin, rays, t_best, owner, rng)
+    rgb = _shade(scene, origin, rays, t_best, owner, rng, textured)
     return rgb, t_best.astype(np.float32)
 
 
-def _shade(scene, origin, rays, t, owner, rng) -> np.ndarray:
-    """Textured colour: per-surface colour × 3-D checker × fine stripes, face light, haze, sky, noise."""
+def _shade(scene, origin, rays, t, owner, rng, textured: bool = True) -> np.ndarray:
+    """Textured colour: per-surface colour × 3-D checkers at two scales, face light, haze, sky, noise."""
     hit = owner >= 0
     owner0 = np.maximum(owner, 0)
     distance = np.where(hit, t, 0.0).astype(np.float32)
@@ -330,8 +337,10 @@ def _shade(scene, origin, rays, t, owner, rng) -> np.ndarray:
     scale = np.array([p.texture for p in scene.primitives], np.float32)[owner0]
     # A quarter-cell phase keeps cell edges off the axis-aligned faces (the ground at z = 0 would flicker).
     cells = sum(np.floor(points[axis] / scale + np.float32(0.25)) for axis in range(3))
-    pattern = (0.72 + 0.28 * (cells % 2)) * (0.92 + 0.08 * np.sin((points[0] + points[1] + points[2])
-                                                                   * np.float32(8 * math.pi) / scale))
+    fine = sum(np.floor(points[axis] * np.float32(5.0) / scale + np.float32(0.25)) for axis in range(3))
+    pattern = (0.72 + 0.28 * (cells % 2)) * (0.9 + 0.1 * (fine % 2))  # crisp edges at two scales
+    if not textured:
+        pattern = np.ones_like(pattern)
     light = np.ones(owner.shape, np.float32)
     for index, prim in enumerate(scene.primitives):
         mine = owner == index
@@ -343,7 +352,7 @@ def _shade(scene, origin, rays, t, owner, rng) -> np.ndarray:
     elevation = (rays[2] / np.sqrt(rays[0] ** 2 + rays[1] ** 2 + rays[2] ** 2))[..., None].astype(np.float32)
     sky = np.float32([0.85, 0.9, 1.0]) * (1 - elevation) + np.float32([0.25, 0.45, 0.85]) * elevation
     image = np.where(hit[..., None], surface, sky) * np.float32(255.0)
-    image += rng.normal(0.0, 2.0, size=image.shape).astype(np.float32)
+    image += rng.normal(0.0, 2.0 if textured else 0.5, size=image.shape).astype(np.float32)
     return np.clip(image + 0.5, 0, 255).astype(np.uint8)
 
 
@@ -380,7 +389,7 @@ def read_unit(root: str, unit: str, options: dict) -> Iterator[Sample]:
         width, height = resolutions[int(rng.integers(len(resolutions)))]
         k = _intrinsics(rng, width, height, options["hfov_range"])
         pose = _camera_pose(scene, rng)
-        rgb, depth = render(scene, pose, k, height, width, rng)
+        rgb, depth = render(scene, pose, k, height, width, rng, textured=bool(options["textured"]))
         yield Sample(
             key=f"{NAME}/{unit}/cam0/{frame:06d}",
             rgb=rgb,

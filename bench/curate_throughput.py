@@ -2,8 +2,9 @@
 
 Baseline: the unavoidable work alone, i.e. JPEG encode + EXR encode + tar write of the same samples.
 Pipeline: the real `run_task` (validate, filters, manifest row with depth statistics, encode, shard write,
-parquet manifest, `_done` marker) fed the same pre-rendered samples, so scene generation is not counted; it is
-timed separately. Rounds alternate baseline and pipeline; the best round of each is reported.
+thumbnail, parquet manifest, `_done` marker) fed the same pre-rendered samples, so scene generation is not
+counted; it is timed separately. It runs once without filters (the spine's own cost) and once with the default
+chain. Rounds alternate; the best round of each is reported.
 
     python bench/curate_throughput.py [--samples 48] [--rounds 7]
 """
@@ -44,13 +45,13 @@ def baseline(samples, directory: str) -> float:
     return time.perf_counter() - started
 
 
-def pipeline(samples, directory: str, round_index: int) -> float:
+def pipeline(samples, directory: str, round_index: int, sets: tuple[str, ...] = ()) -> float:
     adapter = types.ModuleType("bench_cached_source")
     adapter.NAME, adapter.OPTIONS = "cached", {}
     adapter.list_units = lambda root, options: ["cached"]
     adapter.read_unit = lambda root, unit, options: iter(samples)
     sys.modules["bench_cached_source"] = adapter
-    cfg = resolve("bench_cached_source", f"{directory}/run{round_index}", workers=1)
+    cfg = resolve("bench_cached_source", f"{directory}/run{round_index}-{len(sets)}", workers=1, sets=sets)
     tasks = plan(cfg)
     prepare_run_dir(cfg, tasks)
     started = time.perf_counter()
@@ -66,17 +67,21 @@ def main() -> None:
     args = parser.parse_args()
     samples, gen_seconds = generate(args.samples)
     n = len(samples)
-    base_times, pipe_times = [], []
+    base_times, bare_times, full_times = [], [], []
     with tempfile.TemporaryDirectory() as directory:
         for r in range(args.rounds):
             base_times.append(baseline(samples, directory))
-            pipe_times.append(pipeline(samples, directory, r))
-    base_rate, pipe_rate = n / min(base_times), n / min(pipe_times)
+            bare_times.append(pipeline(samples, directory, r, ("filters.enabled=",)))
+            full_times.append(pipeline(samples, directory, r))
+    base_rate, bare_rate, full_rate = (n / min(t) for t in (base_times, bare_times, full_times))
     print(f"samples: {n} at 640x480, best of {args.rounds} rounds, one worker")
     print(f"synthetic generation (not counted): {n / gen_seconds:8.1f} samples/s")
-    print(f"baseline (jpeg + exr + tar):       {base_rate:8.1f} samples/s")
-    print(f"curate run_task:                   {pipe_rate:8.1f} samples/s")
-    print(f"ratio pipeline / baseline:         {pipe_rate / base_rate:8.2f}  (target ≥ 0.70)")
+    print(f"baseline (jpeg + exr + tar):        {base_rate:8.1f} samples/s")
+    print(f"run_task without filters:           {bare_rate:8.1f} samples/s   ratio {bare_rate / base_rate:.2f}"
+          "  (target ≥ 0.70)")
+    # The filters' own budget is half the baseline's time, so with them the bound is 1 / (1 / 0.70 + 0.5).
+    print(f"run_task with the default filters:  {full_rate:8.1f} samples/s   ratio {full_rate / base_rate:.2f}"
+          "  (target ≥ 0.52: the 0.70 above plus the filters' budget of half the baseline time)")
 
 
 if __name__ == "__main__":

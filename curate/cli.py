@@ -135,8 +135,9 @@ def sources() -> None:
         facts = source_defaults_file(name)
         options = {**adapter.OPTIONS, **{k.split(".", 1)[1]: v for k, v in facts.items() if k.startswith(f"{name}.")}}
         click.secho(name, bold=True)
+        depth_range = facts.get("filters.depth_range.range", "?")
         click.echo(f"  label type {facts.get('source.label_type', '?')}, metric {facts.get('source.metric', '?')}, "
-                   f"domain {facts.get('source.domain', '?')}, depth range {facts.get('source.depth_range', '?')} m")
+                   f"domain {facts.get('source.domain', '?')}, depth range {depth_range} m")
         if facts.get("source.notes"):
             click.echo(f"  {facts['source.notes']}")
         for key, value in options.items():
@@ -150,6 +151,35 @@ def _as_flag_value(value) -> str:
     if isinstance(value, list):
         return ",".join(str(v) for v in value)
     return str(value)
+
+
+@main.command(name="filter", cls=ListingCommand)
+@click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+              help="A new filter threshold, e.g. --set filters.blur.max=0.6 (repeatable).")
+def filter_command(run_dir, sets) -> None:
+    """Re-decide kept/dropped from the stored scores (no image is read); rewrites manifests, index and stats."""
+    from curate.config import ConfigError
+    from curate.filtering import refilter
+
+    try:
+        result = refilter(run_dir, sets)
+    except ConfigError as exc:
+        raise click.UsageError(str(exc)) from None
+    changes = ", ".join(f"{k} {v}" for k, v in result["changes"].items()) or "no decision changed"
+    totals = result["stats"]["totals"]
+    click.echo(f"{changes}; now kept {totals['kept']}, dropped {totals['dropped']}, error {totals['error']}")
+
+
+@main.command(cls=ListingCommand)
+@click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--per-end", type=int, default=8, show_default=True, help="Samples shown at each end of a score.")
+def report(run_dir, per_end) -> None:
+    """Write RUN/report/: drops per reason per source, and contact sheets of each filter's extremes."""
+    from curate.report import write_filter_report
+
+    for path in write_filter_report(run_dir, per_end):
+        click.echo(path)
 
 
 @main.command(cls=ListingCommand)

@@ -25,13 +25,14 @@ BASE_DEFAULTS: dict[str, Any] = {
     "source.label_type": "synthetic",
     "source.metric": True,
     "source.domain": "",
-    "source.depth_range": [0.0, 1.0e6],
     "source.notes": "",
     "run.units_per_task": 4,
+    "run.thumbnails": True,
     "shard.max_bytes": 512_000_000,
     "shard.rgb_format": "jpg",
     "shard.jpeg_quality": 95,
     "shard.depth_precision": "half",
+    "shard.store_dropped": False,
 }
 CHOICES: dict[str, tuple[str, ...]] = {
     "source.label_type": LABEL_TYPES,
@@ -86,6 +87,13 @@ def schema_for(adapter) -> dict[str, Any]:
     schema.update({f"{adapter.NAME}.{k}": v for k, v in adapter.OPTIONS.items()})
     schema.update(filters.THRESHOLDS)
     return schema
+
+
+def choices() -> dict[str, tuple[str, ...]]:
+    """Allowed values of the keys that have a fixed set (list keys: allowed elements)."""
+    import filters
+
+    return {**CHOICES, **filters.CHOICES}
 
 
 def source_defaults_file(name: str) -> dict[str, Any]:
@@ -172,8 +180,12 @@ def check_value(key: str, value: Any, default: Any, origin: str = "config") -> A
         raise ConfigError(f"{origin}: {key} must be {expected.__name__}, got {value!r}")
     if expected is list and default and all(isinstance(d, float) for d in default):
         value = [float(v) for v in value]
-    if key in CHOICES and value not in CHOICES[key]:
-        raise ConfigError(f"{origin}: {key} = {value!r} is not allowed; choose one of {', '.join(CHOICES[key])}")
+    allowed = choices().get(key)
+    if allowed is not None:
+        bad = [v for v in (value if isinstance(value, list) else [value]) if v not in allowed]
+        if bad:
+            raise ConfigError(f"{origin}: {key} = {value!r}: {bad[0]!r} is not allowed; "
+                              f"choose from {', '.join(allowed)}")
     if key in POSITIVE_INTS and value <= 0:
         raise ConfigError(f"{origin}: {key} must be positive, got {value}")
     return value

@@ -8,7 +8,6 @@ samples are encoded and written to shards. A task publishes its shards and its m
 from __future__ import annotations
 
 import glob
-import json
 import os
 import shutil
 import time
@@ -20,12 +19,12 @@ import adapters
 import filters
 from curate.codecs import CodecError
 from curate.config import ConfigError, RunConfig
+from curate.rundir import RunPaths, finalize, read_json, write_json
 from curate.sample import FrameError, Sample, SampleError
-from curate.stats import TaskStats, merge
+from curate.stats import TaskStats
 from manifests.schema import error_row, sample_row
 from manifests.writer import ManifestWriter
-from sharding.format import encode_sample
-from sharding.index import build_index, write_index
+from sharding.format import encode_sample, encode_thumbnail
 from sharding.writer import ShardWriter
 
 Progress = Callable[[int], None]
@@ -44,42 +43,6 @@ class StrictError(RuntimeError):
 
 class RunDirError(RuntimeError):
     pass
-
-
-@dataclass(frozen=True)
-class RunPaths:
-    root: str
-
-    @property
-    def manifests(self) -> str:
-        return os.path.join(self.root, "manifests")
-
-    @property
-    def shards(self) -> str:
-        return os.path.join(self.root, "shards")
-
-    @property
-    def done(self) -> str:
-        return os.path.join(self.root, "_done")
-
-    def marker(self, task: int) -> str:
-        return os.path.join(self.done, f"{task:05d}.json")
-
-    def manifest(self, source: str, task: int) -> str:
-        return os.path.join(self.manifests, f"{source}-{task:05d}.parquet")
-
-
-def write_json(path: str, obj: Any) -> None:
-    """Write JSON atomically (temporary name, then rename)."""
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-    os.replace(tmp, path)
-
-
-def read_json(path: str) -> Any:
-    with open(path) as f:
-        return json.load(f)
 
 
 # ---------------------------------------------------------------------------------------------------- plan
@@ -106,14 +69,14 @@ def prepare_run_dir(cfg: RunConfig, tasks: list[dict], *, force: bool = False) -
     paths = RunPaths(cfg.out)
     config_path = os.path.join(cfg.out, "config.json")
     if os.path.exists(config_path) and force:
-        for name in ("manifests", "shards", "_done", "report"):
+        for name in ("manifests", "shards", "thumbs", "_done", "report"):
             shutil.rmtree(os.path.join(cfg.out, name), ignore_errors=True)
-        for name in ("config.json", "plan.json", "index.json", "stats.json"):
+        for name in ("config.json", "plan.json", "index.json", "stats.json", "filters.json"):
             if os.path.exists(os.path.join(cfg.out, name)):
                 os.remove(os.path.join(cfg.out, name))
     elif os.path.exists(config_path):
         _check_same_run(cfg, tasks, config_path)
-    for directory in (paths.manifests, paths.shards, paths.done):
+    for directory in (paths.manifests, paths.shards, paths.thumbs, paths.done):
         os.makedirs(directory, exist_ok=True)
     write_json(config_path, {"config": cfg.to_dict(), "hash": cfg.hash()})
     write_json(os.path.join(cfg.out, "plan.json"), {"source": cfg.source, "tasks": tasks})
@@ -148,10 +111,11 @@ def run_task(cfg_dict: dict, task: dict, progress: Progress | None = None) -> di
     task_id = task["task"]
     remove_unpublished(paths, adapter.NAME, task_id)
     shards = ShardWriter(paths.shards, adapter.NAME, task_id, cfg.values["shard.max_bytes"])
+    thumbs = ShardWriter(paths.thumbs, adapter.NAME, task_id, 1 << 62) if cfg.values["run.thumbnails"] else None
     manifest = ManifestWriter(paths.manifest(adapter.NAME, task_id))
     stats = TaskStats()
     budget = task.get("budget")
-    context = _Context(cfg, adapter.NAME, task_id, shards, set())
+    context = _Context(cfg, adapter.NAME, task_id, shards, thumbs, set())
     started = time.perf_counter()
     try:
         for unit in task["units"]:
@@ -168,9 +132,13 @@ def run_task(cfg_dict: dict, task: dict, progress: Progress | None = None) -> di
             if budget is not None and stats.seen >= budget:
                 break
         records = shards.close()
+        if thumbs is not None:
+            thumbs.close()
         manifest.close()
     except BaseException:
         shards.abort()
+        if thumbs is not None:
+            thumbs.abort()
         raise
     marker = {
         "task": task_id,
@@ -190,14 +158,16 @@ class _Context:
     source: str
     task: int
     shards: ShardWriter
+    thumbs: ShardWriter | None
     keys: set[str]
 
 
 def remove_unpublished(paths: RunPaths, source: str, task: int) -> None:
     """Delete whatever an earlier, unfinished attempt of this task left behind."""
     stem = f"{source}-{task:05d}"
-    for path in glob.glob(os.path.join(paths.shards, f"{stem}-*.tar*")):
-        os.remove(path)
+    for directory in (paths.shards, paths.thumbs):
+        for path in glob.glob(os.path.join(directory, f"{stem}-*.tar*")):
+            os.remove(path)
     for path in glob.glob(os.path.join(paths.manifests, f"{stem}.parquet*")):
         os.remove(path)
 
@@ -228,10 +198,12 @@ def _process(item: Any, unit: str, ctx: _Context) -> dict:
     if item.key in ctx.keys:
         return failed(item.key, "duplicate_key: the adapter yielded this key twice", item.scene)
     ctx.keys.add(item.key)
-    scores, reason = filters.evaluate(item, ctx.cfg.section("filters"))
-    if reason is not None:
-        return sample_row(item, unit=unit, task=ctx.task, status="dropped", reason=reason, scores=scores)
+    item, scores, reason = filters.evaluate(item, ctx.cfg.values)
     values = ctx.cfg.values
+    if ctx.thumbs is not None:
+        ctx.thumbs.write(encode_thumbnail(item), source=item.source, hfov_deg=0.0)
+    if reason is not None and not values["shard.store_dropped"]:
+        return sample_row(item, unit=unit, task=ctx.task, status="dropped", reason=reason, scores=scores)
     try:
         members = encode_sample(
             item, rgb_format=values["shard.rgb_format"], jpeg_quality=values["shard.jpeg_quality"],
@@ -239,34 +211,13 @@ def _process(item: Any, unit: str, ctx: _Context) -> dict:
         )
     except CodecError as exc:
         return failed(item.key, f"encode_error: {exc}", item.scene)
-    row = sample_row(item, unit=unit, task=ctx.task, status="kept", scores=scores)
+    status = "kept" if reason is None else "dropped"
+    row = sample_row(item, unit=unit, task=ctx.task, status=status, reason=reason, scores=scores)
     row["shard"] = ctx.shards.write(members, source=item.source, hfov_deg=row["hfov_deg"])
     return row
 
 
 # ------------------------------------------------------------------------------------------------ finalize
-
-
-def done_markers(run_dir: str) -> list[dict]:
-    return [read_json(p) for p in sorted(glob.glob(os.path.join(run_dir, "_done", "*.json")))]
-
-
-def finalize(run_dir: str) -> dict:
-    """Merge the tasks' markers into ``index.json`` and ``stats.json``; returns the stats."""
-    markers = done_markers(run_dir)
-    planned = read_json(os.path.join(run_dir, "plan.json"))["tasks"]
-    index = build_index([s for m in markers for s in m["shards"]])
-    write_index(run_dir, index)
-    stats = merge([m["counts"] for m in markers])
-    stats.update(
-        tasks_planned=len(planned),
-        tasks_done=len(markers),
-        shards=index["num_shards"],
-        shard_bytes=index["bytes"],
-        focal_bins=index["focal_bins"],
-    )
-    write_json(os.path.join(run_dir, "stats.json"), stats)
-    return stats
 
 
 def run(cfg: RunConfig, *, force: bool = False, progress: Progress | None = None,

@@ -1,30 +1,61 @@
 """Filters: pure functions that score a sample and decide whether to drop it.
 
-A filter family is a module with ``score(sample) -> dict[str, float]`` and
-``decide(scores, thresholds) -> reason | None``. ``CHAIN`` lists the families that run inside ``run_task``, in
-order; ``THRESHOLDS`` holds every threshold key (``filters.<family>.<name>``) with its default, so that sources'
-configs and ``--set`` can override them and unknown keys fail. Scores are stored in the manifest, so a run can be
-re-decided later without reading any image.
+A filter family is a module with ``score(sample, thresholds) -> dict[str, float]`` and
+``decide(scores, thresholds) -> reason | None``; a family may also ``transform(sample, thresholds)`` (the depth
+range invalidates out-of-range pixels). ``CHAIN`` runs inside ``run_task`` in order; every family scores every
+sample, and the first reason wins. Thresholds are config keys ``filters.<family>.<name>`` (defaults below,
+per source in ``configs/<source>.toml``, ``--set`` on the command line). Scores are stored in the manifest as
+``<family>.<name>``, so ``curate filter`` can re-decide a run without reading any image.
 """
 
 from __future__ import annotations
 
-from types import ModuleType
 from typing import Any
 
-CHAIN: tuple[ModuleType, ...] = ()
-THRESHOLDS: dict[str, Any] = {}
+from filters import blur, coverage, depth_range, exposure, topdown
+
+CHAIN = (depth_range, coverage, exposure, blur, topdown)
+FAMILIES = {family.NAME: family for family in CHAIN}
+THRESHOLDS: dict[str, Any] = {"filters.enabled": [family.NAME for family in CHAIN]}
+CHOICES: dict[str, tuple[str, ...]] = {"filters.enabled": tuple(FAMILIES)}
+for _family in CHAIN:
+    THRESHOLDS.update({f"filters.{_family.NAME}.{k}": v for k, v in _family.THRESHOLDS.items()})
+    CHOICES.update({f"filters.{_family.NAME}.{k}": v for k, v in getattr(_family, "CHOICES", {}).items()})
 
 
-def evaluate(sample, thresholds: dict[str, Any]) -> tuple[dict[str, float], str | None]:
-    """Run every filter of the chain: all scores (prefixed with the family) and the first drop reason."""
+def family_thresholds(values: dict[str, Any], name: str) -> dict[str, Any]:
+    """The thresholds of one family from a flat config (``filters.<name>.<key>`` → ``key``)."""
+    prefix = f"filters.{name}."
+    return {k[len(prefix):]: v for k, v in values.items() if k.startswith(prefix)}
+
+
+def evaluate(sample, values: dict[str, Any]):
+    """Run the enabled families: (sample after transforms, all scores as ``family.name``, first reason)."""
     scores: dict[str, float] = {}
     reason: str | None = None
+    enabled = values.get("filters.enabled", THRESHOLDS["filters.enabled"])
     for family in CHAIN:
-        family_name = family.__name__.rpartition(".")[2]
-        mine = family.score(sample)
-        scores.update({f"{family_name}.{k}": float(v) for k, v in mine.items()})
+        if family.NAME not in enabled:
+            continue
+        thresholds = family_thresholds(values, family.NAME)
+        mine = family.score(sample, thresholds)
+        scores.update({f"{family.NAME}.{k}": float(v) for k, v in mine.items()})
         if reason is None:
-            prefix = f"filters.{family_name}."
-            reason = family.decide(mine, {k[len(prefix):]: v for k, v in thresholds.items() if k.startswith(prefix)})
-    return scores, reason
+            reason = family.decide(mine, thresholds)
+        if hasattr(family, "transform"):
+            sample = family.transform(sample, thresholds)
+    return sample, scores, reason
+
+
+def redecide(scores: dict[str, float], values: dict[str, Any]) -> str | None:
+    """The first reason from stored scores under (possibly new) thresholds; families never scored are skipped."""
+    enabled = values.get("filters.enabled", THRESHOLDS["filters.enabled"])
+    for family in CHAIN:
+        prefix = family.NAME + "."
+        mine = {k[len(prefix):]: v for k, v in scores.items() if k.startswith(prefix)}
+        if family.NAME not in enabled or not mine:
+            continue
+        reason = family.decide(mine, family_thresholds(values, family.NAME))
+        if reason is not None:
+            return reason
+    return None

@@ -51,14 +51,16 @@ PERCENTILE_SAMPLE = 1 << 16
 def depth_stats(depth: np.ndarray) -> dict[str, float]:
     """Valid and sky fractions, and the 5/50/95th percentiles of the finite depth (NaN when there is none).
 
-    Percentiles are estimated from at most 65536 finite pixels taken at an even stride (deterministic).
+    Fractions are exact; percentiles are estimated from the finite pixels among at most 65536 taken at an
+    even stride over the image (deterministic).
     """
-    finite = depth[np.isfinite(depth)]
-    sky = np.count_nonzero(depth == np.inf)
-    stats = {"valid_frac": finite.size / depth.size, "sky_frac": sky / depth.size}
-    if finite.size:
-        step = max(1, finite.size // PERCENTILE_SAMPLE)
-        p5, p50, p95 = np.percentile(finite[::step], [5, 50, 95])
+    sky = int(np.count_nonzero(depth == np.inf))
+    finite = int(np.count_nonzero(depth == depth)) - sky  # NaN ≠ NaN
+    stats = {"valid_frac": finite / depth.size, "sky_frac": sky / depth.size}
+    probe = depth.ravel()[:: max(1, depth.size // PERCENTILE_SAMPLE)]
+    probe = probe[np.isfinite(probe)]
+    if probe.size:
+        p5, p50, p95 = np.percentile(probe, [5, 50, 95])
     else:
         p5 = p50 = p95 = float("nan")
     stats.update(depth_p5=float(p5), depth_p50=float(p50), depth_p95=float(p95))

@@ -25,6 +25,8 @@ from curate.codecs import decode_depth_exr, decode_json, decode_rgb, encode_dept
 from curate.sample import Sample
 
 EXTENSIONS = ("rgb.jpg", "rgb.png", "depth.exr", "meta.json")
+THUMB_EXTENSION = "thumb.jpg"  # the run's thumbnail tars (RUN/thumbs), for reports: one member per sample
+THUMB_LONG_SIDE = 160
 REQUIRED = ("depth.exr", "meta.json")
 
 
@@ -138,6 +140,25 @@ def iter_shard_members(fileobj: IO[bytes], shard: str = "?") -> Iterator[tuple[s
         raise ShardFormatError(f"{shard}: truncated or corrupt tar after key {current_key!r}: {exc}") from exc
     if current_key is not None:
         yield current_key, fields
+
+
+def encode_thumbnail(sample: Sample, long_side: int = THUMB_LONG_SIDE) -> list[tuple[str, bytes]]:
+    """A small JPEG of the sample's image (long side ``long_side``), as the one member of a thumbnail tar."""
+    import cv2
+
+    h, w = sample.rgb.shape[:2]
+    scale = min(1.0, long_side / max(h, w))
+    small = cv2.resize(sample.rgb, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
+    return [(f"{sample.key}.{THUMB_EXTENSION}", encode_rgb(small, "jpg", 85))]
+
+
+def iter_thumbnails(path: str) -> Iterator[tuple[str, np.ndarray]]:
+    """(key, RGB) of every thumbnail in a thumbnail tar."""
+    with open(path, "rb") as f:
+        for key, members in iter_shard_members(f, shard=path):
+            if set(members) != {THUMB_EXTENSION}:
+                raise ShardFormatError(f"{path}: {key}: expected only {THUMB_EXTENSION}, got {sorted(members)}")
+            yield key, decode_rgb(members[THUMB_EXTENSION])
 
 
 def iter_shard(path: str) -> Iterator[tuple[Sample, dict]]:

@@ -79,7 +79,7 @@ def test_config_facts_match_what_the_adapter_produces():
     facts = source_defaults_file("synthetic")
     s = next(samples())
     assert facts["source.label_type"] == s.label_type and facts["source.metric"] == s.metric
-    lo, hi = facts["source.depth_range"]
+    lo, hi = facts["filters.depth_range.range"]
     for s in samples():
         finite = s.depth[np.isfinite(s.depth)]
         assert lo <= finite.min() and finite.max() <= hi

@@ -25,7 +25,7 @@ def test_set_parses_lists_bools_and_numbers():
 @pytest.mark.parametrize("sets, words", [
     (["nope=1"], "unknown key 'nope'"),
     (["synthetic.sed=1"], "Did you mean synthetic.seed"),
-    (["shard.rgb_format=webp"], "choose one of jpg, png"),
+    (["shard.rgb_format=webp"], "choose from jpg, png"),
     (["shard.max_bytes=0"], "must be positive"),
     (["source.metric=maybe"], "expected bool"),
     (["synthetic.seed"], "expected key=value"),

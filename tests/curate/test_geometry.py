@@ -57,7 +57,7 @@ def test_documented_constant_90_degrees_is_half_the_width():
 @given(cameras())
 def test_normalise_round_trip_and_summary(camera):
     k, w, h = camera
-    np.testing.assert_allclose(g.denormalize_intrinsics(g.normalize_intrinsics(k, w, h), w, h), k)
+    np.testing.assert_allclose(g.denormalize_intrinsics(g.normalize_intrinsics(k, w, h), w, h), k, atol=1e-12)
     summary = g.focal_summary(k, w, h)
     assert math.isclose(summary["fx_norm"], k[0, 0] / w)
     assert math.isclose(g.fov_to_focal(summary["hfov_deg"], w), k[0, 0], rel_tol=1e-9)

@@ -84,7 +84,7 @@ def test_manifest_has_a_row_per_sample_and_stats_agree(half_run):
 
 
 def _digests(run_dir):
-    files = sorted([*(run_dir / "shards").iterdir(), *(run_dir / "manifests").iterdir()])
+    files = sorted(f for name in ("shards", "manifests", "thumbs") for f in (run_dir / name).iterdir())
     return {f.name: hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
 
 
@@ -195,7 +195,7 @@ def test_cli_run_of_the_synthetic_source_prints_a_summary(tmp_path):
     (["run", "--source", "synthetic", "--out", "X", "--set", "shard.depth=half"],
      ["unknown key 'shard.depth'", "shard.depth_precision"]),
     (["run", "--source", "synthetic", "--out", "X", "--set", "shard.depth_precision=float16"],
-     ["shard.depth_precision", "half, float32"]),
+     ["shard.depth_precision", "choose from half, float32"]),
     (["run", "--source", "synthetic", "--out", "X", "--set", "synthetic.seed=abc"], ["synthetic.seed", "int"]),
 ])
 def test_bad_flags_fail_at_once_listing_what_is_allowed(args, words, tmp_path):

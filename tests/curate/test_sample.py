@@ -53,3 +53,8 @@ def test_validate_names_the_key_field_and_problem(overrides, field, words):
 def test_bad_key_characters_are_refused(key):
     with pytest.raises(SampleError, match="key"):
         make(key=key).validate()
+
+
+def test_a_zero_size_image_is_refused_with_a_reason():
+    with pytest.raises(SampleError, match="rgb: shape must be H×W×3"):
+        make(rgb=np.zeros((0, 6, 3), np.uint8), depth=np.zeros((0, 6), np.float32)).validate()

@@ -1,0 +1,115 @@
+"""The run directory: its paths, atomic JSON, and the summaries (index.json, stats.json) built from it.
+
+The manifests are the source of truth for what was kept: ``stats.json`` and each shard's ``skip_keys`` in
+``index.json`` (samples stored in a shard whose status is not ``kept``, after a later ``curate filter``) are
+derived from them, so a run and a re-filtered run are summarised the same way.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+from collections import Counter, defaultdict
+from dataclasses import dataclass
+from typing import Any
+
+from curate.stats import reason_code
+from manifests.read import read_manifests
+from sharding.index import build_index, write_index
+
+
+@dataclass(frozen=True)
+class RunPaths:
+    root: str
+
+    @property
+    def manifests(self) -> str:
+        return os.path.join(self.root, "manifests")
+
+    @property
+    def shards(self) -> str:
+        return os.path.join(self.root, "shards")
+
+    @property
+    def thumbs(self) -> str:
+        return os.path.join(self.root, "thumbs")
+
+    @property
+    def done(self) -> str:
+        return os.path.join(self.root, "_done")
+
+    @property
+    def report(self) -> str:
+        return os.path.join(self.root, "report")
+
+    def marker(self, task: int) -> str:
+        return os.path.join(self.done, f"{task:05d}.json")
+
+    def manifest(self, source: str, task: int) -> str:
+        return os.path.join(self.manifests, f"{source}-{task:05d}.parquet")
+
+
+def write_json(path: str, obj: Any) -> None:
+    """Write JSON atomically (temporary name, then rename)."""
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+    os.replace(tmp, path)
+
+
+def read_json(path: str) -> Any:
+    with open(path) as f:
+        return json.load(f)
+
+
+def done_markers(run_dir: str) -> list[dict]:
+    return [read_json(p) for p in sorted(glob.glob(os.path.join(run_dir, "_done", "*.json")))]
+
+
+def manifest_stats(run_dir: str) -> tuple[dict, dict[str, list[str]]]:
+    """Counts per source (seen / kept / dropped / error, reasons by code) and, per shard, its non-kept keys."""
+    table = read_manifests(run_dir, columns=["key", "source", "status", "reason", "shard"]).to_pydict()
+    per_source: dict[str, Counter] = defaultdict(Counter)
+    skip: dict[str, list[str]] = defaultdict(list)
+    for key, source, status, reason, shard in zip(*table.values(), strict=True):
+        counter = per_source[source]
+        counter["seen"] += 1
+        counter[status] += 1
+        if status != "kept":
+            counter[f"{status}:{reason_code(reason)}"] += 1
+            if shard:
+                skip[shard].append(key)
+    by_source, totals = {}, Counter()
+    for source, counter in sorted(per_source.items()):
+        entry = {name: counter.get(name, 0) for name in ("seen", "kept", "dropped", "error")}
+        for status in ("dropped", "error"):
+            found = {k.split(":", 1)[1]: v for k, v in counter.items() if k.startswith(status + ":")}
+            entry[f"{status}_reasons"] = dict(sorted(found.items(), key=lambda kv: (-kv[1], kv[0])))
+        by_source[source] = entry
+        totals.update({k: entry[k] for k in ("seen", "kept", "dropped", "error")})
+    stats = {"totals": {k: totals.get(k, 0) for k in ("seen", "kept", "dropped", "error")}, "by_source": by_source}
+    return stats, {shard: sorted(keys) for shard, keys in skip.items()}
+
+
+def finalize(run_dir: str) -> dict:
+    """Write ``index.json`` (from the tasks' markers, with skip lists from the manifests) and ``stats.json``."""
+    markers = done_markers(run_dir)
+    planned = read_json(os.path.join(run_dir, "plan.json"))["tasks"]
+    stats, skip = manifest_stats(run_dir)
+    records = []
+    for record in (s for m in markers for s in m["shards"]):
+        keys = skip.get(record["name"], [])
+        records.append({**record, "skip_keys": keys, "num_kept": record["count"] - len(keys)})
+    index = build_index(records)
+    index["num_kept"] = sum(r["num_kept"] for r in records)
+    write_index(run_dir, index)
+    stats.update(
+        tasks_planned=len(planned),
+        tasks_done=len(markers),
+        shards=index["num_shards"],
+        shard_bytes=index["bytes"],
+        focal_bins=index["focal_bins"],
+    )
+    write_json(os.path.join(run_dir, "stats.json"), stats)
+    return stats

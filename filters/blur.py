@@ -1,0 +1,117 @@
+"""Blur: Crete et al.'s re-blur ratio ("blur effect"), worst of four directions, at a fixed working size.
+
+For each direction the image's gradient is compared with the gradient of a copy re-blurred by an 11-pixel box
+along that direction: ``B = |Σ s − Σ max(0, s − s_blur)| / Σ s`` (0 = sharp, 1 = fully blurred). It is a ratio
+of gradient sums, so flat, textureless regions add little to either sum and sharp plain renders are not punished
+(variance of the Laplacian is; see filters-and-focal.md §1). The four directions are the two image axes and the
+two axes of the central half rotated by 45°, so motion blur at any angle shows in one of them; ``spread`` (max −
+min) is large under motion blur. Same values as ``skimage.measure.blur_effect(h_size=11)`` on each axis, computed
+with OpenCV in float32 (about 10× faster).
+
+A second, depth-aware vote catches isotropic (defocus) blur, which the ratio sees less well: on pixels where
+the depth jumps by more than 5 % and the 7×7 intensity range exceeds 12 levels, the image gradient over the local
+range (Sobel ÷ 8) is 0.5 for an ideal step edge and falls as blur grows; ``edge_sharpness`` is its 90th
+percentile over ``edge_pixels`` such pixels (filters-and-focal.md §1, "depth-edge sharpness").
+
+Scores: ``b4`` (worst direction), ``spread``, ``edge_sharpness``, ``edge_pixels``. Reasons: ``blur_high``
+(b4 > ``max``), ``blur_motion`` (b4 > ``motion_max`` with a directional spread > ``motion_spread``),
+``blur_defocus`` (edge_sharpness < ``min_edge_sharpness`` over at least ``min_edge_pixels``). A sample with no
+gradient at all (a constant image) scores NaN and is left to the exposure filter.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from filters._image import working_gray
+
+NAME = "blur"
+# Calibrated at the 320 px working size on the labelled check set (tests/filters/checkset.py): sharp renders,
+# textured or plain, score b4 ≤ 0.43 and edge sharpness ≥ 0.35; 15 px motion blur (7.5 px at working size)
+# scores b4 ≥ 0.53, defocus σ ≥ 3 px edge sharpness ≤ 0.26. filters-and-focal.md measured sharp photos at
+# b4 ≤ 0.46 and recommends 0.65 to reject, 0.55 to suspect, at 512 px where the same blur scores higher.
+THRESHOLDS = {
+    "max": 0.52,
+    "motion_max": 0.50,
+    "motion_spread": 0.2,
+    "min_edge_sharpness": 0.28,
+    "min_edge_pixels": 200,
+}
+H_SIZE = 11
+
+
+def crete_blur(gray: np.ndarray, h_size: int = H_SIZE) -> list[float]:
+    """Blur effect along rows (axis 0) and columns (axis 1) of a grey image; NaN where there is no gradient."""
+    import cv2
+
+    image = gray.astype(np.float32)
+    values = []
+    for axis in (0, 1):
+        ksize = (1, h_size) if axis == 0 else (h_size, 1)  # OpenCV sizes are (width, height)
+        dx, dy = (0, 1) if axis == 0 else (1, 0)
+        blurred = cv2.blur(image, ksize, borderType=cv2.BORDER_REFLECT)
+        sharp = np.abs(cv2.Sobel(image, cv2.CV_32F, dx, dy, ksize=3, borderType=cv2.BORDER_REFLECT))
+        reblurred = np.abs(cv2.Sobel(blurred, cv2.CV_32F, dx, dy, ksize=3, borderType=cv2.BORDER_REFLECT))
+        lost = cv2.max(cv2.subtract(sharp, reblurred), 0.0)
+        m1 = cv2.sumElems(sharp[2:-1, 2:-1])[0]  # skimage leaves out the same border rows and columns
+        m2 = cv2.sumElems(lost[2:-1, 2:-1])[0]
+        values.append(abs(m1 - m2) / m1 if m1 > 0 else math.nan)
+    return values
+
+
+def rotated_centre(gray: np.ndarray, degrees: float = 45.0) -> np.ndarray:
+    """The central half (width/2 × height/2) of the image turned by ``degrees`` about its centre."""
+    import cv2
+
+    h, w = gray.shape
+    matrix = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), degrees, 1.0)
+    matrix[:, 2] -= [w / 4, h / 4]  # move the output window onto the central half
+    return cv2.warpAffine(gray, matrix, (max(w // 2, 1), max(h // 2, 1)), flags=cv2.INTER_LINEAR)
+
+
+def depth_edge_sharpness(gray: np.ndarray, depth: np.ndarray) -> tuple[float, int]:
+    """(90th percentile of |∇I| / local range on textured depth edges, number of such pixels)."""
+    import cv2
+
+    h, w = gray.shape
+    z = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST) if depth.shape != gray.shape else depth
+    # a depth jump of more than 5 % between horizontal or vertical neighbours (NaN compares false)
+    jump = np.zeros((h, w), np.uint8)
+    jump[:, :-1] = cv2.absdiff(z[:, 1:], z[:, :-1]) > 0.05 * cv2.min(z[:, 1:], z[:, :-1])
+    jump[:-1, :] |= cv2.absdiff(z[1:, :], z[:-1, :]) > 0.05 * cv2.min(z[1:, :], z[:-1, :])
+    kernel = np.ones((7, 7), np.uint8)
+    local_range = cv2.subtract(cv2.dilate(gray, kernel), cv2.erode(gray, kernel))
+    edges = (jump > 0) & (local_range > 12)
+    count = int(np.count_nonzero(edges))
+    if count == 0:
+        return math.nan, 0
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
+    ratio = cv2.magnitude(gx, gy)[edges] / (8.0 * local_range[edges].astype(np.float32))
+    return float(np.percentile(ratio, 90)), count
+
+
+def score(sample, thresholds: dict) -> dict[str, float]:
+    gray = working_gray(sample.rgb)
+    nan = {"b4": math.nan, "spread": math.nan, "edge_sharpness": math.nan, "edge_pixels": 0.0}
+    if min(gray.shape) < 16:
+        return nan
+    directions = crete_blur(gray) + crete_blur(rotated_centre(gray))
+    if any(math.isnan(v) for v in directions):
+        return nan
+    sharpness, count = depth_edge_sharpness(gray, sample.depth)
+    return {"b4": max(directions), "spread": max(directions) - min(directions),
+            "edge_sharpness": sharpness, "edge_pixels": float(count)}
+
+
+def decide(scores: dict[str, float], thresholds: dict) -> str | None:
+    if scores["b4"] > thresholds["max"]:
+        return "blur_high"
+    if scores["b4"] > thresholds["motion_max"] and scores["spread"] > thresholds["motion_spread"]:
+        return "blur_motion"
+    if scores["edge_pixels"] >= thresholds["min_edge_pixels"] and (
+            scores["edge_sharpness"] < thresholds["min_edge_sharpness"]):
+        return "blur_defocus"
+    return None

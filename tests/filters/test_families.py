@@ -1,0 +1,123 @@
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from skimage.measure import blur_effect
+
+import filters
+from adapters import synthetic
+from curate.config import resolve
+from filters import blur, coverage, depth_range, exposure, topdown
+
+VALUES = resolve("synthetic", "x").values
+OPTIONS = {**synthetic.OPTIONS, "resolutions": ["160x120"], "frames_per_scene": 1}
+
+
+def sample(unit="room_0000", **changes):
+    s = next(synthetic.read_unit("", unit, OPTIONS))
+    return dataclasses.replace(s, **changes)
+
+
+def th(name):
+    return filters.family_thresholds(VALUES, name)
+
+
+def test_opencv_blur_effect_equals_scikit_image():
+    gray = np.random.default_rng(0).integers(0, 255, (90, 120)).astype(np.uint8)
+    gray = np.ascontiguousarray(np.repeat(gray, 2, axis=1)[:, :120])
+    ours = blur.crete_blur(gray)
+    theirs = blur_effect(gray, h_size=11, reduce_func=None)
+    np.testing.assert_allclose(ours, theirs, rtol=1e-5)
+
+
+def test_all_nan_depth_is_dropped_for_coverage_with_a_clear_reason():
+    s = sample(depth=np.full((120, 160), np.nan, np.float32))
+    _, scores, reason = filters.evaluate(s, VALUES)
+    assert reason == "coverage_low" and scores["coverage.valid_frac"] == 0.0
+
+
+def test_a_constant_image_is_low_contrast_not_an_exception():
+    s = sample(rgb=np.full((120, 160, 3), 128, np.uint8))
+    _, scores, reason = filters.evaluate(s, VALUES)
+    assert reason == "exposure_low_contrast"
+    assert math.isnan(scores["blur.b4"])
+
+
+def test_sparse_lidar_needs_points_not_a_fraction():
+    depth = np.full((120, 160), np.nan, np.float32)
+    depth[::10, ::10] = 5.0  # 192 points, 1 % of the image
+    lidar = sample(depth=depth, label_type="lidar")
+    assert coverage.decide(coverage.score(lidar, th("coverage")), th("coverage")) is None
+    dense = sample(depth=depth)
+    assert coverage.decide(coverage.score(dense, th("coverage")), th("coverage")) == "coverage_low"
+
+
+def test_depth_range_invalidates_or_clips_and_leaves_sky_alone():
+    depth = np.array([[0.001, 1.0, 3000.0, np.inf]], np.float32)
+    s = sample(depth=depth, rgb=np.zeros((1, 4, 3), np.uint8))
+    t = {"range": [0.01, 2500.0], "mode": "invalidate", "max_p99_ratio": 1.5}
+    out = depth_range.transform(s, t).depth
+    assert np.isnan(out[0, 0]) and out[0, 1] == 1.0 and np.isnan(out[0, 2]) and np.isposinf(out[0, 3])
+    clipped = depth_range.transform(s, {**t, "mode": "clip"}).depth
+    assert clipped.tolist() == [[np.float32(0.01), 1.0, 2500.0, np.inf]]
+    assert s.depth[0, 2] == 3000.0  # the input is not modified
+    scores = depth_range.score(s, t)
+    assert scores["below_frac"] == scores["above_frac"] == 1 / 3
+
+
+def test_depth_in_millimetres_is_caught_as_a_scale_error():
+    s = sample()
+    t = {"range": [0.01, 20.0], "mode": "invalidate", "max_p99_ratio": 1.5}
+    in_mm = dataclasses.replace(s, depth=s.depth * 1000)
+    assert depth_range.decide(depth_range.score(in_mm, t), t) == "depth_range_median"
+    assert depth_range.decide(depth_range.score(s, t), t) is None
+
+
+def test_relative_depth_is_not_ranged():
+    s = sample(metric=False)
+    s = dataclasses.replace(s, depth=s.depth * 1e4)
+    t = {"range": [0.01, 20.0], "mode": "invalidate", "max_p99_ratio": 1.5}
+    assert depth_range.transform(s, t) is s and depth_range.decide(depth_range.score(s, t), t) is None
+
+
+def test_topdown_says_which_evidence_it_used():
+    s = sample()
+    assert topdown.score(s, th("topdown"))["evidence_gravity"] == 1.0
+    blind = dataclasses.replace(s, gravity=None)
+    scores = topdown.score(blind, th("topdown"))
+    assert scores["evidence_gravity"] == 0.0 and not math.isnan(scores["plane_inliers"])
+
+
+def test_a_wall_close_up_has_no_ordering_without_gravity():
+    wall = synthetic.Scene("wall", "room", [synthetic.Primitive("plane", np.full(3, 0.5),
+                                                                 normal=np.array([1.0, 0, 0]), offset=2.5)], False)
+    pose = synthetic.look_at(np.array([0.0, 0, 1.5]), np.array([1.0, 0, 1.5]))
+    k = np.array([[100.0, 0, 79.5], [0, 100.0, 59.5], [0, 0, 1]])
+    rgb, depth = synthetic.render(wall, pose, k, 120, 160, np.random.default_rng(0))
+    scores = topdown.geometry_scores(depth, k)
+    assert scores["plane_inliers"] == 1.0 and scores["normal_angle_deg"] < 1.0 and scores["spread"] < 1.01
+    assert topdown.decide({"evidence_gravity": 0.0, "elevation_deg": math.nan, **scores},
+                          th("topdown")) == "topdown_no_ordering"
+
+
+def test_exposure_percentiles_come_from_the_histogram():
+    s = sample(rgb=np.tile(np.arange(256, dtype=np.uint8)[None, :, None], (4, 1, 3)))
+    scores = exposure.score(dataclasses.replace(s, depth=np.ones((4, 256), np.float32)), th("exposure"))
+    assert scores["median"] in (127.0, 128.0) and scores["p1"] <= 3 and scores["p99"] >= 252
+
+
+@pytest.mark.parametrize("key", ["filters.blur.max=0.5", "filters.enabled=exposure,coverage"])
+def test_thresholds_are_config_keys(key):
+    values = resolve("synthetic", "x", sets=[key]).values
+    name, _, text = key.partition("=")
+    assert values[name] in (0.5, ["exposure", "coverage"])
+
+
+def test_unknown_family_or_mode_is_refused():
+    from curate.config import ConfigError
+
+    with pytest.raises(ConfigError, match="choose from depth_range, coverage, exposure, blur, topdown"):
+        resolve("synthetic", "x", sets=["filters.enabled=blurr"])
+    with pytest.raises(ConfigError, match="invalidate, clip"):
+        resolve("synthetic", "x", sets=["filters.depth_range.mode=clamp"])
