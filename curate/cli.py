@@ -172,6 +172,56 @@ def filter_command(run_dir, sets) -> None:
 
 
 @main.command(cls=ListingCommand)
+@click.argument("runs", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--benchmarks", default="nyuv2,kitti,eth3d,ibims1,ddad,diode,hammer", show_default=True,
+              help="Benchmark presets (configs/benchmarks.toml), comma-separated.")
+@click.option("--benchmark-dir", "benchmark_dirs", multiple=True, type=click.Path(exists=True, file_okay=False),
+              help="Also a benchmark read from its own files (annotation json or MoGe meta.json folders).")
+@click.option("--benchmark-view", default="eval", show_default=True,
+              help="Preset cameras as evaluated (eval: MoGe's crop) or as shot (native).")
+@click.option("--target", default="mix", show_default=True, help="mix | benchmarks | uniform (over the corpus span).")
+@click.option("--mix", type=float, default=0.7, show_default=True, help="Benchmarks' share of the mix target.")
+@click.option("--clip", type=float, default=10.0, show_default=True, help="Largest weight (relative to mean 1).")
+@click.option("--ess-floor", type=float, default=0.3, show_default=True, help="Refuse weights under this ESS/N.")
+@click.option("--tolerance", type=float, default=0.1, show_default=True, help="±relative focal for coverage.")
+@click.option("--resolution", default="640x480", show_default=True, help="Working W×H of the pixel-focal view.")
+@click.option("--balance", default="none", show_default=True, help="none | source (match the target per source).")
+@click.option("--out", "out", default=None, type=click.Path(file_okay=False), help="Report folder (RUN/report).")
+def focal(runs, benchmarks, benchmark_dirs, benchmark_view, target, mix, clip, ess_floor, tolerance, resolution,
+          balance, out) -> None:
+    """Camera coverage of RUNS against the benchmarks; sampling weights; render plan; report."""
+    from curate.benchmarks import BenchmarkError, from_directory, load_presets
+    from curate.focal import FocalError
+    from curate.focal_report import run_focal
+
+    try:
+        w, h = (int(v) for v in resolution.lower().replace("×", "x").split("x"))
+        chosen = load_presets([b for b in benchmarks.split(",") if b], benchmark_view)
+        chosen += [from_directory(d) for d in benchmark_dirs]
+        result = run_focal(list(runs), chosen, target=target, mix=mix, clip=clip, ess_floor=ess_floor,
+                           tolerance=tolerance, resolution=(w, h), balance=balance, out=out)
+    except (BenchmarkError, FocalError) as exc:
+        raise click.UsageError(str(exc)) from None
+    except ValueError:
+        raise click.UsageError(f"--resolution {resolution!r}: expected WIDTHxHEIGHT") from None
+    out_console = Console()
+    table = Table(title="coverage, worst first", title_justify="left")
+    for column in ("benchmark", "fx/W", "hFOV°", f"within ±{tolerance:.0%}", "weighted", "density/median"):
+        table.add_column(column, justify="right")
+    for r in result["coverage"]:
+        table.add_row(r["benchmark"], f"{r['fx_norm']:.3f}", f"{r['hfov_deg']:.1f}", f"{r['share_within']:.1%}",
+                      f"{r['share_within_weighted']:.1%}", f"{r['density_vs_median']:.2f}")
+    out_console.print(table)
+    plan = result["render_plan"]
+    out_console.print(
+        f"{result['samples']} samples; ESS {result['ess_frac']:.1%}; TV to target "
+        f"{result['tv_to_target']['before']:.3f} → {result['tv_to_target']['after']:.3f}; "
+        f"{result['invalid_focal']['count']} rows with missing/non-positive focal; render plan: "
+        f"{sum(b['count'] for b in plan)} samples in {len(plan)} bands")
+    out_console.print(f"report: {out or os.path.join(runs[0], 'report')}/focal.html; weights: RUN/weights.parquet")
+
+
+@main.command(cls=ListingCommand)
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
 @click.option("--per-end", type=int, default=8, show_default=True, help="Samples shown at each end of a score.")
 def report(run_dir, per_end) -> None:
