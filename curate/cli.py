@@ -222,6 +222,52 @@ def focal(runs, benchmarks, benchmark_dirs, benchmark_view, target, mix, clip, e
 
 
 @main.command(cls=ListingCommand)
+@click.argument("runs", nargs=-1, required=True)
+@click.option("--weights", default=None, help="Target shares per group, comma-separated, in group order "
+              "(runs as given; sources and focal bins sorted). Default: natural (focal: weights.parquet).")
+@click.option("--by", default="run", show_default=True, help="Group by run | source | focal (bin).")
+@click.option("--count", type=int, default=20, show_default=True, help="How many samples to print.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--epoch", type=int, default=0, show_default=True)
+@click.option("--rank", type=int, default=0, show_default=True)
+@click.option("--world", type=int, default=1, show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="One JSON object per sample, then a summary object.")
+def stream(runs, weights, by, count, seed, epoch, rank, world, as_json) -> None:
+    """Print the samples training would see, in order, and the realised vs target proportions."""
+    import json as json_module
+    from collections import Counter
+
+    from sharding.stream import Stream, StreamError
+
+    try:
+        shares = [float(w) for w in weights.split(",")] if weights else None
+        st = Stream(list(runs), by=by, weights=shares, seed=seed, rank=rank, world=world, batch_size=1,
+                    decode=False, epoch_size=max(count * world, 1))
+    except (StreamError, ValueError) as exc:
+        raise click.UsageError(str(exc)) from None
+    st.set_epoch(epoch)
+    group_of = {"run": "run", "source": "source", "focal": "focal_bin"}[by]
+    seen: Counter = Counter()
+    for n, item in enumerate(st):
+        if n >= count:
+            break
+        seen[str(item[group_of])] += 1
+        if as_json:
+            click.echo(json_module.dumps(item))
+        else:
+            click.echo(f"{item['position']:>8} {item['key']}  [{item[group_of]}]")
+    total = sum(seen.values())
+    summary = {name: {"target": float(share), "realised": seen.get(name, 0) / max(total, 1), "count": seen.get(name, 0)}
+               for name, share in zip(st.group_names, st.shares, strict=True)}
+    if as_json:
+        click.echo(json_module.dumps({"summary": summary, "samples": total, "by": by, "seed": seed, "epoch": epoch}))
+    else:
+        click.echo(f"\n{total} samples, by {by}:")
+        for name, entry in summary.items():
+            click.echo(f"  {name}: target {entry['target']:.3f}, realised {entry['realised']:.3f} ({entry['count']})")
+
+
+@main.command(cls=ListingCommand)
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
 @click.option("--per-end", type=int, default=8, show_default=True, help="Samples shown at each end of a score.")
 def report(run_dir, per_end) -> None:

@@ -23,9 +23,10 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from curate.benchmarks import Benchmark
+from curate.geometry import FOCAL_BIN_EDGES, focal_bin_index
 from manifests.read import read_manifests
 
-EDGES = np.geomspace(0.25, 4.0, 41)
+EDGES = FOCAL_BIN_EDGES
 TARGETS = ("mix", "benchmarks", "uniform")
 BALANCES = ("none", "source")
 
@@ -82,7 +83,7 @@ def load_corpus(runs: list[str]) -> Corpus:
 
 def bin_of(fx_norm: np.ndarray) -> np.ndarray:
     """Bin index (0 … 39) of each fx / width; values outside [0.25, 4] go to the edge bins."""
-    return np.clip(np.searchsorted(EDGES, fx_norm, side="right") - 1, 0, len(EDGES) - 2)
+    return focal_bin_index(fx_norm)
 
 
 def histogram(bins: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:

@@ -111,6 +111,16 @@ def focal_summary(intrinsics: np.ndarray, width: int, height: int) -> dict[str, 
     }
 
 
+# The project's focal bins: 40 log bins of fx / width over [0.25, 4] (horizontal FOV ≈ 127° … 14°).
+FOCAL_BIN_EDGES = np.geomspace(0.25, 4.0, 41)
+
+
+def focal_bin_index(fx_norm: np.ndarray) -> np.ndarray:
+    """Bin (0 … 39) of each fx / width; values outside [0.25, 4] fall in the edge bins."""
+    edges = FOCAL_BIN_EDGES
+    return np.clip(np.searchsorted(edges, fx_norm, side="right") - 1, 0, len(edges) - 2)
+
+
 def resize_intrinsics(intrinsics: np.ndarray, sx: float, sy: float) -> np.ndarray:
     """K of an image resized by factors (sx, sy): f → s·f, c → s·(c + 0.5) − 0.5."""
     k = intrinsics.astype(np.float64).copy()
@@ -132,25 +142,30 @@ def crop_intrinsics(intrinsics: np.ndarray, x0: int, y0: int) -> np.ndarray:
 def resize(
     rgb: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, width: int, height: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Resize rgb (area/linear) and depth (nearest: depth is never interpolated across edges), updating K."""
+    """Resize rgb (area when shrinking 2× or more, else bilinear) and depth (nearest: depth is never
+    interpolated across edges), updating K."""
     import cv2
 
     h0, w0 = depth.shape
-    shrinking = width < w0 and height < h0
-    rgb_out = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)
+    # Area averaging only pays when shrinking by 2× or more (and is OpenCV's slow path otherwise).
+    strong_shrink = width * 2 <= w0 and height * 2 <= h0
+    rgb_out = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA if strong_shrink else cv2.INTER_LINEAR)
     depth_out = cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST_EXACT)
     return rgb_out, depth_out, resize_intrinsics(intrinsics, width / w0, height / h0)
 
 
 def crop(
-    rgb: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, x0: int, y0: int, width: int, height: int
+    rgb: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, x0: int, y0: int, width: int, height: int,
+    *, copy: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Crop a window of width×height whose top-left pixel is (x0, y0), updating K."""
+    """Crop a window of width×height whose top-left pixel is (x0, y0), updating K (views if not ``copy``)."""
     h0, w0 = depth.shape
     if x0 < 0 or y0 < 0 or x0 + width > w0 or y0 + height > h0:
         raise ValueError(f"crop ({x0}, {y0}, {width}×{height}) is outside the {w0}×{h0} image")
     window = (slice(y0, y0 + height), slice(x0, x0 + width))
-    return rgb[window].copy(), depth[window].copy(), crop_intrinsics(intrinsics, x0, y0)
+    if copy:
+        return rgb[window].copy(), depth[window].copy(), crop_intrinsics(intrinsics, x0, y0)
+    return rgb[window], depth[window], crop_intrinsics(intrinsics, x0, y0)
 
 
 # ----------------------------------------------------------------------------------------------- projection

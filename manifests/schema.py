@@ -2,7 +2,9 @@
 
 Focal length is given in three forms: pixels (fx, fy, cx, cy at the stored width × height), ``fx_norm`` =
 fx / width, and ``hfov_deg``. Depth statistics are over finite depth (metres when ``metric``); ``valid_frac``
-counts finite pixels, ``sky_frac`` the +inf ones. ``scores`` holds every filter score by name.
+counts finite pixels, ``sky_frac`` the +inf ones. ``shard``, ``offset`` and ``size`` locate a stored sample's
+members in its tar (byte offset of the first header, bytes spanned), so a loader can read any one sample
+directly. ``scores`` holds every filter score by name.
 """
 
 from __future__ import annotations
@@ -41,6 +43,8 @@ SCHEMA = pa.schema([
     ("depth_p50", pa.float64()),
     ("depth_p95", pa.float64()),
     ("shard", pa.string()),
+    ("offset", pa.int64()),
+    ("size", pa.int64()),
     ("scores", pa.map_(pa.string(), pa.float64())),
 ])
 

@@ -161,6 +161,45 @@ def iter_thumbnails(path: str) -> Iterator[tuple[str, np.ndarray]]:
             yield key, decode_rgb(members[THUMB_EXTENSION])
 
 
+def parse_members(data: bytes | memoryview, shard: str = "?") -> Iterator[tuple[str, memoryview]]:
+    """(name, payload) of the regular members in a run of raw tar blocks (ustar, with PAX or GNU long names),
+    without copying payloads; stops at the end of the data or at an end-of-archive block."""
+    view = memoryview(data)
+    position, long_name = 0, None
+    while position + 512 <= len(view):
+        header = bytes(view[position:position + 512])
+        if header == b"\0" * 512:
+            return
+        try:
+            size = int(header[124:136].split(b"\0")[0].strip() or b"0", 8)
+        except ValueError:
+            raise ShardFormatError(f"{shard}: corrupt tar header at byte {position}") from None
+        kind = header[156:157]
+        body = view[position + 512: position + 512 + size]
+        if len(body) != size:
+            raise ShardFormatError(f"{shard}: truncated tar member at byte {position}")
+        position += 512 + (size + 511) // 512 * 512
+        if kind == b"x":  # PAX extended header: "LEN key=value\n" records
+            for record in bytes(body).decode("utf-8").splitlines():
+                key, _, value = record.partition(" ")[2].partition("=")
+                if key == "path":
+                    long_name = value
+        elif kind == b"L":  # GNU long name
+            long_name = bytes(body).rstrip(b"\0").decode("utf-8")
+        elif kind in (b"0", b"\0"):
+            name = long_name or _ustar_name(header)
+            long_name = None
+            yield name, body
+        else:
+            long_name = None
+
+
+def _ustar_name(header: bytes) -> str:
+    name = header[0:100].split(b"\0")[0].decode("utf-8")
+    prefix = header[345:500].split(b"\0")[0].decode("utf-8") if header[257:262] == b"ustar" else ""
+    return f"{prefix}/{name}" if prefix else name
+
+
 def iter_shard(path: str) -> Iterator[tuple[Sample, dict]]:
     """Decoded (Sample, meta) of every sample in a shard file, in stored order."""
     with open(path, "rb") as f:

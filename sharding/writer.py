@@ -59,13 +59,16 @@ class ShardWriter:
         self._hash = hashlib.sha256()
         self._record: ShardRecord | None = None
 
-    def write(self, members: list[tuple[str, bytes]], *, source: str, hfov_deg: float) -> str:
-        """Add one sample; returns the shard name it went into."""
+    def write(self, members: list[tuple[str, bytes]], *, source: str, hfov_deg: float) -> tuple[str, int, int]:
+        """Add one sample; returns (shard name, byte offset of its first header, bytes it spans).
+
+        The offset and size let a reader fetch one sample without reading the shard from the start."""
         size = sum(512 + (len(data) + 511) // 512 * 512 for _, data in members)
         if self._record is not None and self._record.count and self._record.bytes + size > self.max_bytes:
             self._publish()
         if self._record is None:
             self._open()
+        start = self._tar.offset
         for name, data in members:
             info = tarfile.TarInfo(name)
             info.size, info.mtime, info.mode = len(data), 0, 0o644
@@ -80,7 +83,7 @@ class ShardWriter:
         key = split_member_name(members[0][0])[0]
         record.first_key = record.first_key or key
         record.last_key = key
-        return record.name
+        return record.name, start, self._tar.offset - start
 
     def _open(self) -> None:
         name = shard_name(self.source, self.task, self._part)
