@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from curate import geometry
+import curate.geometry as geometry
 from curate.codecs import decode_rgb, encode_rgb
 
 
