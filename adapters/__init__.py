@@ -13,7 +13,9 @@ import importlib
 from types import ModuleType
 
 SOURCES: dict[str, str] = {
+    "argoverse2": "adapters.argoverse2",
     "synthetic": "adapters.synthetic",
+    "waymo": "adapters.waymo",
 }
 REQUIRED = ("NAME", "OPTIONS", "list_units", "read_unit")
 

@@ -249,3 +249,45 @@ def undistort_pixels(
         pts, intrinsics.astype(np.float64), np.asarray(distortion, np.float64), P=new_intrinsics
     )
     return out[:, 0, 0].reshape(np.shape(u)), out[:, 0, 1].reshape(np.shape(v))
+
+
+# ---------------------------------------------------------------------------------------------------- poses
+
+
+def quaternion_to_matrix(qw: float, qx: float, qy: float, qz: float) -> np.ndarray:
+    """3×3 rotation of a (w, x, y, z) quaternion (normalised first; Hamilton convention)."""
+    q = np.array([qw, qx, qy, qz], np.float64)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def pose_matrix(rotation: np.ndarray, translation) -> np.ndarray:
+    """4×4 rigid transform from a 3×3 rotation and a translation."""
+    pose = np.eye(4)
+    pose[:3, :3] = rotation
+    pose[:3, 3] = translation
+    return pose
+
+
+def interpolate_pose(times: np.ndarray, quaternions: np.ndarray, translations: np.ndarray, t: float) -> np.ndarray:
+    """4×4 pose at time t from timestamped (w, x, y, z) quaternions and translations: linear in translation,
+    spherical-linear in rotation between the two nearest samples (clamped at the ends)."""
+    i = int(np.searchsorted(times, t))
+    if i <= 0 or i >= len(times):
+        j = 0 if i <= 0 else len(times) - 1
+        return pose_matrix(quaternion_to_matrix(*quaternions[j]), translations[j])
+    t0, t1 = float(times[i - 1]), float(times[i])
+    a = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
+    q0, q1 = quaternions[i - 1] / np.linalg.norm(quaternions[i - 1]), quaternions[i] / np.linalg.norm(quaternions[i])
+    if np.dot(q0, q1) < 0:
+        q1 = -q1
+    angle = math.acos(min(1.0, float(np.dot(q0, q1))))
+    if angle < 1e-9:
+        q = q0
+    else:
+        q = (math.sin((1 - a) * angle) * q0 + math.sin(a * angle) * q1) / math.sin(angle)
+    return pose_matrix(quaternion_to_matrix(*q), (1 - a) * translations[i - 1] + a * translations[i])

@@ -1,0 +1,166 @@
+"""Argoverse 2 Sensor dataset: every camera image with sparse metric planar depth from the nearest LiDAR sweep.
+
+Layout (av2-api ``av2_sensor_dataloader.py``): ``ROOT/{split}/{log}/sensors/cameras/{camera}/{timestamp_ns}.jpg``,
+``sensors/lidar/{timestamp_ns}.feather``, ``calibration/intrinsics.feather`` (fx_px fy_px cx_px cy_px k1 k2 k3
+height_px width_px), ``calibration/egovehicle_SE3_sensor.feather`` (sensor → ego: qw qx qy qz tx_m ty_m tz_m),
+``city_SE3_egovehicle.feather`` (ego → city per timestamp_ns). A unit is one log (``split/log``).
+
+Conventions and conversions (dataset-formats.md §1):
+- LiDAR x y z are float16 metres **in the ego frame at the sweep's time**. Each sweep is **motion-compensated**
+  to the image's time: ``p_ego(t_image) = inv(city_SE3_ego(t_image)) · city_SE3_ego(t_sweep) · p``, ego poses
+  interpolated between their timestamps (slerp / linear).
+- Camera axes are OpenCV's (x right, y down, z forward; av2 culls on z > 0), so depth = camera-frame z; points
+  are z-buffered into the pixel whose centre is nearest (``curate.geometry.splat_depth``).
+- Images are already undistorted (maintainers, av2-api issues #219/#226): K is pinhole, k1..k3 unused.
+- ring_front_center is portrait (1550 × 2048). The city frame is gravity-aligned (z up).
+- ``cam_to_world`` = city_SE3_ego(t_image) · ego_SE3_camera; label ``lidar``, metric, domain ``driving``.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+from collections.abc import Iterator
+
+import numpy as np
+
+from curate.codecs import CodecError, decode_rgb
+from curate.geometry import interpolate_pose, make_intrinsics, pose_matrix, quaternion_to_matrix, splat_depth
+from curate.sample import FrameError, Sample
+
+NAME = "argoverse2"
+VERSION = "1"
+RING = ["ring_front_center", "ring_front_left", "ring_front_right", "ring_side_left", "ring_side_right",
+        "ring_rear_left", "ring_rear_right"]
+OPTIONS = {
+    "cameras": list(RING),
+    "frame_stride": 1,
+    "max_sweep_offset_ms": 60.0,
+    "min_depth_m": 0.5,
+}
+
+
+def list_units(root: str, options: dict) -> list[str]:
+    """``split/log`` of every log under ROOT (a log is a folder with ``sensors/`` and ``calibration/``)."""
+    found = glob.glob(os.path.join(root, "*", "*", "calibration", "intrinsics.feather"))
+    return sorted(os.path.relpath(os.path.dirname(os.path.dirname(p)), root) for p in found)
+
+
+def _read_feather(path: str):
+    import pyarrow.feather as feather
+
+    return feather.read_table(path).to_pydict()
+
+
+def read_calibration(log_dir: str) -> tuple[dict, dict]:
+    """(camera → K and size, sensor → ego_SE3_sensor 4×4)."""
+    intrinsics = _read_feather(os.path.join(log_dir, "calibration", "intrinsics.feather"))
+    cameras = {}
+    for i, name in enumerate(intrinsics["sensor_name"]):
+        k = make_intrinsics(intrinsics["fx_px"][i], intrinsics["fy_px"][i], intrinsics["cx_px"][i],
+                            intrinsics["cy_px"][i])
+        cameras[name] = (k, int(intrinsics["width_px"][i]), int(intrinsics["height_px"][i]))
+    extrinsics = _read_feather(os.path.join(log_dir, "calibration", "egovehicle_SE3_sensor.feather"))
+    sensors = {}
+    for i, name in enumerate(extrinsics["sensor_name"]):
+        rotation = quaternion_to_matrix(extrinsics["qw"][i], extrinsics["qx"][i], extrinsics["qy"][i],
+                                        extrinsics["qz"][i])
+        sensors[name] = pose_matrix(rotation, [extrinsics["tx_m"][i], extrinsics["ty_m"][i], extrinsics["tz_m"][i]])
+    return cameras, sensors
+
+
+class EgoPoses:
+    """city_SE3_egovehicle as a function of time (ns)."""
+
+    def __init__(self, log_dir: str) -> None:
+        table = _read_feather(os.path.join(log_dir, "city_SE3_egovehicle.feather"))
+        order = np.argsort(table["timestamp_ns"])
+        self.times = np.asarray(table["timestamp_ns"], np.int64)[order]
+        self.quaternions = np.stack([np.asarray(table[k], np.float64) for k in ("qw", "qx", "qy", "qz")], 1)[order]
+        self.translations = np.stack([np.asarray(table[k], np.float64) for k in ("tx_m", "ty_m", "tz_m")], 1)[order]
+
+    def at(self, t_ns: int) -> np.ndarray:
+        if t_ns < self.times[0] or t_ns > self.times[-1]:
+            raise ValueError(f"no ego pose around t={t_ns} (poses span {self.times[0]}…{self.times[-1]})")
+        return interpolate_pose(self.times.astype(np.float64), self.quaternions, self.translations, float(t_ns))
+
+
+def read_sweep(path: str) -> np.ndarray:
+    """N×3 float64 LiDAR points (ego frame at the sweep's time) of one sweep feather."""
+    table = _read_feather(path)
+    return np.stack([np.asarray(table[a], np.float64) for a in ("x", "y", "z")], axis=1)
+
+
+def motion_compensate(points: np.ndarray, city_from_ego_sweep: np.ndarray, city_from_ego_image: np.ndarray):
+    """Ego-frame points at the sweep's time → ego frame at the image's time (static world assumed)."""
+    transform = np.linalg.inv(city_from_ego_image) @ city_from_ego_sweep
+    return points @ transform[:3, :3].T + transform[:3, 3]
+
+
+def project(points_ego: np.ndarray, ego_from_camera: np.ndarray, k: np.ndarray, width: int, height: int,
+            min_depth: float) -> np.ndarray:
+    """Sparse planar depth (NaN where no point) of ego-frame points seen by a camera; nearest point wins."""
+    camera_from_ego = np.linalg.inv(ego_from_camera)
+    cam = points_ego @ camera_from_ego[:3, :3].T + camera_from_ego[:3, 3]
+    z = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = k[0, 0] * cam[:, 0] / z + k[0, 2]
+        v = k[1, 1] * cam[:, 1] / z + k[1, 2]
+    return splat_depth(u, v, z, height, width, min_depth=min_depth)
+
+
+def _timestamps(directory: str, suffix: str) -> np.ndarray:
+    names = [os.path.basename(p)[: -len(suffix)] for p in glob.glob(os.path.join(directory, "*" + suffix))]
+    return np.array(sorted(int(n) for n in names if n.isdigit()), np.int64)
+
+
+def read_unit(root: str, unit: str, options: dict) -> Iterator[Sample | FrameError]:
+    log_dir = os.path.join(root, unit)
+    log = os.path.basename(unit)
+    cameras, sensors = read_calibration(log_dir)
+    poses = EgoPoses(log_dir)
+    sweeps = _timestamps(os.path.join(log_dir, "sensors", "lidar"), ".feather")
+    cache: dict[int, np.ndarray] = {}
+    for camera in options["cameras"]:
+        images = _timestamps(os.path.join(log_dir, "sensors", "cameras", camera), ".jpg")
+        for t_image in images[:: max(1, int(options["frame_stride"]))]:
+            key = f"{NAME}/{log}/{camera}/{t_image}"
+            if camera not in cameras or camera not in sensors:
+                yield FrameError(key, f"missing_calibration: {camera} is not in calibration/*.feather", scene=log)
+                continue
+            try:
+                yield _sample(log_dir, log, camera, int(t_image), cameras[camera], sensors[camera], poses, sweeps,
+                              cache, options)
+            except (OSError, ValueError, CodecError) as exc:
+                yield FrameError(key, f"frame_error: {exc}", scene=log)
+
+
+def _sample(log_dir, log, camera, t_image, calibration, ego_from_camera, poses, sweeps, cache, options) -> Sample:
+    k, width, height = calibration
+    relative = os.path.join("sensors", "cameras", camera, f"{t_image}.jpg")
+    with open(os.path.join(log_dir, relative), "rb") as f:
+        data = f.read()
+    rgb = decode_rgb(data)
+    if rgb.shape[:2] != (height, width):
+        raise ValueError(f"{relative} is {rgb.shape[1]}×{rgb.shape[0]}, calibration says {width}×{height}")
+    if not len(sweeps):
+        raise ValueError("no LiDAR sweep in sensors/lidar")
+    t_sweep = int(sweeps[np.argmin(np.abs(sweeps - t_image))])
+    if abs(t_sweep - t_image) > options["max_sweep_offset_ms"] * 1e6:
+        raise ValueError(f"nearest LiDAR sweep is {abs(t_sweep - t_image) / 1e6:.0f} ms from the image")
+    if t_sweep not in cache:
+        cache.clear()
+        cache[t_sweep] = read_sweep(os.path.join(log_dir, "sensors", "lidar", f"{t_sweep}.feather"))
+    city_from_image = poses.at(t_image)
+    points = motion_compensate(cache[t_sweep], poses.at(t_sweep), city_from_image)
+    depth = project(points, ego_from_camera, k, width, height, options["min_depth_m"])
+    if not np.isfinite(depth).any():
+        raise ValueError(f"no LiDAR return in view of {camera} (sweep {t_sweep})")
+    cam_to_world = city_from_image @ ego_from_camera
+    return Sample(
+        key=f"{NAME}/{log}/{camera}/{t_image}", rgb=rgb, depth=depth, intrinsics=k, label_type="lidar", metric=True,
+        source=NAME, scene=log, domain="driving", cam_to_world=cam_to_world,
+        gravity=cam_to_world[:3, :3].T @ np.array([0.0, 0.0, -1.0]),
+        lineage={"image": relative, "image_bytes": len(data), "sweep": f"sensors/lidar/{t_sweep}.feather",
+                 "sweep_offset_ns": t_sweep - t_image, "adapter": f"{NAME} v{VERSION}"},
+    )
