@@ -18,12 +18,12 @@ Conventions and conversions (dataset-formats.md §1):
 
 from __future__ import annotations
 
-import glob
-import os
+import posixpath
 from collections.abc import Iterator
 
 import numpy as np
 
+from adapters import _io
 from curate.codecs import CodecError, decode_rgb
 from curate.geometry import interpolate_pose, make_intrinsics, pose_matrix, quaternion_to_matrix, splat_depth
 from curate.sample import FrameError, Sample
@@ -42,25 +42,25 @@ OPTIONS = {
 
 def list_units(root: str, options: dict) -> list[str]:
     """``split/log`` of every log under ROOT (a log is a folder with ``sensors/`` and ``calibration/``)."""
-    found = glob.glob(os.path.join(root, "*", "*", "calibration", "intrinsics.feather"))
-    return sorted(os.path.relpath(os.path.dirname(os.path.dirname(p)), root) for p in found)
+    return sorted(posixpath.dirname(posixpath.dirname(p)) for p in _io.glob(root, "*/*/calibration/intrinsics.feather"))
 
 
-def _read_feather(path: str):
+def _read_feather(root: str, rel: str):
     import pyarrow.feather as feather
 
-    return feather.read_table(path).to_pydict()
+    with _io.open_file(root, rel) as f:
+        return feather.read_table(f).to_pydict()
 
 
-def read_calibration(log_dir: str) -> tuple[dict, dict]:
-    """(camera → K and size, sensor → ego_SE3_sensor 4×4)."""
-    intrinsics = _read_feather(os.path.join(log_dir, "calibration", "intrinsics.feather"))
+def read_calibration(root: str, log: str) -> tuple[dict, dict]:
+    """(camera → K and size, sensor → ego_SE3_sensor 4×4) of the log ``split/log`` under ROOT."""
+    intrinsics = _read_feather(root, f"{log}/calibration/intrinsics.feather")
     cameras = {}
     for i, name in enumerate(intrinsics["sensor_name"]):
         k = make_intrinsics(intrinsics["fx_px"][i], intrinsics["fy_px"][i], intrinsics["cx_px"][i],
                             intrinsics["cy_px"][i])
         cameras[name] = (k, int(intrinsics["width_px"][i]), int(intrinsics["height_px"][i]))
-    extrinsics = _read_feather(os.path.join(log_dir, "calibration", "egovehicle_SE3_sensor.feather"))
+    extrinsics = _read_feather(root, f"{log}/calibration/egovehicle_SE3_sensor.feather")
     sensors = {}
     for i, name in enumerate(extrinsics["sensor_name"]):
         rotation = quaternion_to_matrix(extrinsics["qw"][i], extrinsics["qx"][i], extrinsics["qy"][i],
@@ -72,8 +72,8 @@ def read_calibration(log_dir: str) -> tuple[dict, dict]:
 class EgoPoses:
     """city_SE3_egovehicle as a function of time (ns)."""
 
-    def __init__(self, log_dir: str) -> None:
-        table = _read_feather(os.path.join(log_dir, "city_SE3_egovehicle.feather"))
+    def __init__(self, root: str, log: str) -> None:
+        table = _read_feather(root, f"{log}/city_SE3_egovehicle.feather")
         order = np.argsort(table["timestamp_ns"])
         self.times = np.asarray(table["timestamp_ns"], np.int64)[order]
         self.quaternions = np.stack([np.asarray(table[k], np.float64) for k in ("qw", "qx", "qy", "qz")], 1)[order]
@@ -85,9 +85,9 @@ class EgoPoses:
         return interpolate_pose(self.times.astype(np.float64), self.quaternions, self.translations, float(t_ns))
 
 
-def read_sweep(path: str) -> np.ndarray:
+def read_sweep(root: str, rel: str) -> np.ndarray:
     """N×3 float64 LiDAR points (ego frame at the sweep's time) of one sweep feather."""
-    table = _read_feather(path)
+    table = _read_feather(root, rel)
     return np.stack([np.asarray(table[a], np.float64) for a in ("x", "y", "z")], axis=1)
 
 
@@ -109,37 +109,36 @@ def project(points_ego: np.ndarray, ego_from_camera: np.ndarray, k: np.ndarray, 
     return splat_depth(u, v, z, height, width, min_depth=min_depth)
 
 
-def _timestamps(directory: str, suffix: str) -> np.ndarray:
-    names = [os.path.basename(p)[: -len(suffix)] for p in glob.glob(os.path.join(directory, "*" + suffix))]
+def _timestamps(root: str, folder: str, suffix: str) -> np.ndarray:
+    names = [posixpath.basename(p)[: -len(suffix)] for p in _io.glob(root, f"{folder}/*{suffix}")]
     return np.array(sorted(int(n) for n in names if n.isdigit()), np.int64)
 
 
 def read_unit(root: str, unit: str, options: dict) -> Iterator[Sample | FrameError]:
-    log_dir = os.path.join(root, unit)
-    log = os.path.basename(unit)
-    cameras, sensors = read_calibration(log_dir)
-    poses = EgoPoses(log_dir)
-    sweeps = _timestamps(os.path.join(log_dir, "sensors", "lidar"), ".feather")
+    log = posixpath.basename(unit)
+    cameras, sensors = read_calibration(root, unit)
+    poses = EgoPoses(root, unit)
+    sweeps = _timestamps(root, f"{unit}/sensors/lidar", ".feather")
     cache: dict[int, np.ndarray] = {}
     for camera in options["cameras"]:
-        images = _timestamps(os.path.join(log_dir, "sensors", "cameras", camera), ".jpg")
+        images = _timestamps(root, f"{unit}/sensors/cameras/{camera}", ".jpg")
         for t_image in images[:: max(1, int(options["frame_stride"]))]:
             key = f"{NAME}/{log}/{camera}/{t_image}"
             if camera not in cameras or camera not in sensors:
                 yield FrameError(key, f"missing_calibration: {camera} is not in calibration/*.feather", scene=log)
                 continue
             try:
-                yield _sample(log_dir, log, camera, int(t_image), cameras[camera], sensors[camera], poses, sweeps,
+                yield _sample(root, unit, camera, int(t_image), cameras[camera], sensors[camera], poses, sweeps,
                               cache, options)
             except (OSError, ValueError, CodecError) as exc:
                 yield FrameError(key, f"frame_error: {exc}", scene=log)
 
 
-def _sample(log_dir, log, camera, t_image, calibration, ego_from_camera, poses, sweeps, cache, options) -> Sample:
+def _sample(root, unit, camera, t_image, calibration, ego_from_camera, poses, sweeps, cache, options) -> Sample:
     k, width, height = calibration
-    relative = os.path.join("sensors", "cameras", camera, f"{t_image}.jpg")
-    with open(os.path.join(log_dir, relative), "rb") as f:
-        data = f.read()
+    log = posixpath.basename(unit)
+    relative = f"sensors/cameras/{camera}/{t_image}.jpg"
+    data = _io.read_bytes(root, f"{unit}/{relative}")
     rgb = decode_rgb(data)
     if rgb.shape[:2] != (height, width):
         raise ValueError(f"{relative} is {rgb.shape[1]}×{rgb.shape[0]}, calibration says {width}×{height}")
@@ -150,7 +149,7 @@ def _sample(log_dir, log, camera, t_image, calibration, ego_from_camera, poses, 
         raise ValueError(f"nearest LiDAR sweep is {abs(t_sweep - t_image) / 1e6:.0f} ms from the image")
     if t_sweep not in cache:
         cache.clear()
-        cache[t_sweep] = read_sweep(os.path.join(log_dir, "sensors", "lidar", f"{t_sweep}.feather"))
+        cache[t_sweep] = read_sweep(root, f"{unit}/sensors/lidar/{t_sweep}.feather")
     city_from_image = poses.at(t_image)
     points = motion_compensate(cache[t_sweep], poses.at(t_sweep), city_from_image)
     depth = project(points, ego_from_camera, k, width, height, options["min_depth_m"])

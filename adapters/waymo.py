@@ -27,13 +27,13 @@ Conversions (dataset-formats.md §5, waymo-open-dataset ``range_image_utils``):
 
 from __future__ import annotations
 
-import glob
 import math
-import os
+import posixpath
 from collections.abc import Iterator
 
 import numpy as np
 
+from adapters import _io
 from curate.codecs import CodecError, decode_rgb
 from curate.geometry import make_intrinsics, splat_depth, undistort_image, undistort_pixels
 from curate.sample import FrameError, Sample
@@ -49,20 +49,22 @@ KEY_T, KEY_CAM, KEY_LASER = "key.frame_timestamp_micros", "key.camera_name", "ke
 
 
 def list_units(root: str, options: dict) -> list[str]:
-    found = glob.glob(os.path.join(root, "*", "camera_image", "*.parquet"))
-    return sorted(f"{p.split(os.sep)[-3]}/{os.path.basename(p)[: -len('.parquet')]}" for p in found)
+    found = _io.glob(root, "*/camera_image/*.parquet")
+    return sorted(f"{p.split('/')[0]}/{posixpath.basename(p)[: -len('.parquet')]}" for p in found)
 
 
-def _path(root: str, unit: str, component: str) -> str:
+def _path(unit: str, component: str) -> str:
     split, segment = unit.split("/", 1)
-    return os.path.join(root, split, component, f"{segment}.parquet")
+    return f"{split}/{component}/{segment}.parquet"
 
 
 def _read(root, unit, component, columns, timestamp=None) -> dict:
     import pyarrow.parquet as pq
 
     filters = [(KEY_T, "=", int(timestamp))] if timestamp is not None else None
-    return pq.read_table(_path(root, unit, component), columns=columns, filters=filters).to_pydict()
+    fs, _ = _io.filesystem(root)
+    return pq.read_table(_io.full(root, _path(unit, component)), columns=columns, filters=filters,
+                         filesystem=fs).to_pydict()
 
 
 def _matrix(values) -> np.ndarray:
@@ -125,7 +127,7 @@ class Segment:
     """The per-segment tables that are small (calibrations, poses, frame list), read once."""
 
     def __init__(self, root: str, unit: str) -> None:
-        missing = [c for c in COMPONENTS if not os.path.exists(_path(root, unit, c))]
+        missing = [c for c in COMPONENTS if not _io.exists(root, _path(unit, c))]
         if missing:
             raise FileNotFoundError(f"segment {unit} lacks component(s) {', '.join(missing)}")
         cam = "[CameraCalibrationComponent]."
@@ -144,7 +146,7 @@ class Segment:
         self.poses = {int(t): _matrix(m) for t, m in zip(table[KEY_T], table[
             "[VehiclePoseComponent].world_from_vehicle.transform"], strict=True)}
         self.frames = sorted({int(t) for t in _read(root, unit, "camera_image", [KEY_T])[KEY_T]})
-        self.has_lidar_pose = os.path.exists(_path(root, unit, "lidar_pose"))
+        self.has_lidar_pose = _io.exists(root, _path(unit, "lidar_pose"))
 
 
 def frame_points(root: str, unit: str, segment: Segment, t: int, returns: list[int]):

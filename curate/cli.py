@@ -32,8 +32,9 @@ def main() -> None:
 
 @main.command(cls=ListingCommand)
 @click.option("--source", required=True, help="Adapter name (see `curate sources`) or a dotted module path.")
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Run directory to write.")
-@click.option("--root", default=None, help="Source root (native layout). Default: source.root of the config.")
+@click.option("--out", "out", required=True, help="Run directory to write: a path or an fsspec URL (s3://…).")
+@click.option("--root", default=None, help="Source root (native layout; a path or fsspec URL). "
+              "Default: source.root of the config.")
 @click.option("--limit", type=int, default=None, help="At most N samples, shared evenly over the tasks.")
 @click.option("--workers", type=int, default=min(4, os.cpu_count() or 1), show_default=True,
               help="Parallel worker processes (1 = run in this process).")
@@ -43,7 +44,11 @@ def main() -> None:
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Override one config key, e.g. --set synthetic.seed=3 (repeatable; last wins).")
 @click.option("--force", is_flag=True, help="Start over if --out holds a run made with another config.")
-def run(source, out, root, limit, workers, strict, config_file, sets, force) -> None:
+@click.option("--executor", default="local", show_default=True,
+              help="local (process pool) | ray (Ray tasks; pip install '.[ray]').")
+@click.option("--address", default=None, help="With --executor ray: a cluster address (auto | HOST:PORT); "
+              "default: a local Ray instance with --workers CPUs.")
+def run(source, out, root, limit, workers, strict, config_file, sets, force, executor, address) -> None:
     """Turn a source into manifests, shards, an index and stats under --out.
 
     A rerun of the same command skips the tasks already done (their `_done` markers) and redoes the rest.
@@ -55,7 +60,7 @@ def run(source, out, root, limit, workers, strict, config_file, sets, force) -> 
 
     try:
         cfg = config_module.resolve(source, out, root=root, limit=limit, workers=workers, strict=strict,
-                                    config_file=config_file, sets=sets)
+                                    config_file=config_file, sets=sets, executor=executor, address=address)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
     started = time.perf_counter()
@@ -265,6 +270,23 @@ def stream(runs, weights, by, count, seed, epoch, rank, world, as_json) -> None:
         click.echo(f"\n{total} samples, by {by}:")
         for name, entry in summary.items():
             click.echo(f"  {name}: target {entry['target']:.3f}, realised {entry['realised']:.3f} ({entry['count']})")
+
+
+@main.command(cls=ListingCommand)
+@click.argument("run_dir")
+@click.option("--quick", is_flag=True, help="Sizes and hashes only (no decoding).")
+def verify(run_dir, quick) -> None:
+    """Re-read every shard of RUN_DIR (a path or URL): hashes, counts against the manifests, every field decoded."""
+    from curate.verify import verify as verify_run
+
+    problems, summary = verify_run(run_dir, quick=quick)
+    for problem in problems:
+        click.echo(problem)
+    what = "sizes and hashes" if quick else "hashes, counts and every decoded field"
+    click.echo(f"{summary['checked']} of {summary['shards']} shards checked ({what}): "
+               f"{'OK' if not problems else f'{len(problems)} problem(s)'}")
+    if problems:
+        sys.exit(1)
 
 
 @main.command(cls=ListingCommand)

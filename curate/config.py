@@ -41,7 +41,8 @@ CHOICES: dict[str, tuple[str, ...]] = {
 }
 POSITIVE_INTS = ("run.units_per_task", "shard.max_bytes", "shard.jpeg_quality")
 # Knobs that change how a run goes, not what it writes: left out of the config hash.
-NOT_HASHED = ("workers", "strict", "out")
+NOT_HASHED = ("workers", "strict", "out", "executor", "address")
+EXECUTORS = ("local", "ray")
 
 
 class ConfigError(ValueError):
@@ -57,6 +58,8 @@ class RunConfig:
     workers: int = 1
     strict: bool = False
     values: dict[str, Any] = field(default_factory=dict)
+    executor: str = "local"
+    address: str | None = None
 
     def section(self, name: str) -> dict[str, Any]:
         """The keys under ``name.`` with the prefix removed."""
@@ -67,6 +70,7 @@ class RunConfig:
         return {
             "source": self.source, "out": self.out, "root": self.root, "limit": self.limit,
             "workers": self.workers, "strict": self.strict, "values": dict(sorted(self.values.items())),
+            "executor": self.executor, "address": self.address,
         }
 
     @classmethod
@@ -126,6 +130,8 @@ def resolve(
     strict: bool = False,
     config_file: str | None = None,
     sets: tuple[str, ...] | list[str] = (),
+    executor: str = "local",
+    address: str | None = None,
 ) -> RunConfig:
     """Build the RunConfig for one run, applying the layers in precedence order."""
     import adapters
@@ -151,8 +157,10 @@ def resolve(
         raise ConfigError(f"--limit must be a positive number of samples, got {limit}")
     if workers <= 0:
         raise ConfigError(f"--workers must be ≥ 1, got {workers}")
+    if executor not in EXECUTORS:
+        raise ConfigError(f"--executor {executor!r}: choose one of {', '.join(EXECUTORS)}")
     resolved_root = root if root is not None else values["source.root"]
-    return RunConfig(source, out, resolved_root, limit, workers, strict, values)
+    return RunConfig(source, out, resolved_root, limit, workers, strict, values, executor, address)
 
 
 def _check_known(key: str, schema: dict[str, Any], origin: str) -> None:

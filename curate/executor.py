@@ -1,8 +1,14 @@
-"""Running tasks: in this process (one worker) or in a process pool, with progress and fail-fast strictness.
+"""Running tasks: in this process (one worker), in a local process pool, or as Ray tasks; with progress and
+fail-fast strictness.
 
 Workers are started with ``spawn`` (no inherited threads or locks) and report progress through a queue. A task
 that raises does not stop the others; its error is collected and the run reports it (it has no ``_done`` marker,
 so the next run of the same command redoes it). A `StrictError` stops the whole run at once.
+
+Under Ray (``--executor ray``, optional extra ``pip install .[ray]``) each task is one Ray task with
+``workers`` CPUs in a local instance (or the cluster at ``--address``); a task whose worker dies is retried
+(``max_retries``), and since a task publishes by rename and writes its marker last, a retried task simply
+starts over. Progress there is reported per finished task.
 """
 
 from __future__ import annotations
@@ -45,6 +51,9 @@ def run_tasks(
     *,
     progress: Callable[[int], None] | None = None,
     on_done: Callable[[dict], None] | None = None,
+    executor: str = "local",
+    address: str | None = None,
+    retries: int = 2,
 ) -> list[dict]:
     """Run ``fn(cfg_dict, task, progress=…)`` for every task; returns the markers in completion order."""
     from curate.run import StrictError
@@ -53,7 +62,9 @@ def run_tasks(
     on_done = on_done or (lambda marker: None)
     markers: list[dict] = []
     failures: dict[int, str] = {}
-    if workers == 1 or len(tasks) <= 1:
+    if executor == "ray":
+        _run_ray(fn, cfg_dict, tasks, workers, progress, on_done, markers, failures, address, retries)
+    elif workers == 1 or len(tasks) <= 1:
         for task in tasks:
             try:
                 markers.append(fn(cfg_dict, task, progress=progress))
@@ -98,6 +109,49 @@ def _run_pool(fn, cfg_dict, tasks, workers, progress, on_done, markers, failures
             raise
         finally:
             _drain(progress_queue, progress)
+
+
+def _ray_call(fn: Callable, cfg_dict: dict, task: dict) -> dict:
+    return fn(cfg_dict, task)
+
+
+def _seen(marker: dict) -> int:
+    return sum(counts.get("seen", 0) for counts in marker["counts"].values())
+
+
+def _run_ray(fn, cfg_dict, tasks, workers, progress, on_done, markers, failures, address, retries) -> None:
+    from curate.run import StrictError
+
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("--executor ray needs Ray: pip install '.[ray]'") from None
+    started_here = not ray.is_initialized()
+    if started_here:
+        options = {"address": address} if address else {"num_cpus": workers}
+        ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False, **options)
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=retries)(_ray_call)
+        refs = {remote.remote(fn, cfg_dict, task): task for task in tasks}
+        pending = list(refs)
+        while pending:
+            finished, pending = ray.wait(pending, num_returns=1, timeout=1.0)
+            for ref in finished:
+                try:
+                    marker = ray.get(ref)
+                except StrictError:
+                    for other in pending:
+                        ray.cancel(other, force=True)
+                    raise
+                except Exception as exc:  # a task's own error: recorded, the run goes on
+                    failures[refs[ref]["task"]] = f"{type(exc).__name__}: {exc}"
+                    continue
+                markers.append(marker)
+                progress(_seen(marker))
+                on_done(marker)
+    finally:
+        if started_here:
+            ray.shutdown()
 
 
 def _drain(progress_queue, progress) -> None:

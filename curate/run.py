@@ -7,7 +7,7 @@ samples are encoded and written to shards. A task publishes its shards and its m
 
 from __future__ import annotations
 
-import glob
+import json
 import os
 import shutil
 import time
@@ -19,9 +19,10 @@ import adapters
 import filters
 from curate.codecs import CodecError
 from curate.config import ConfigError, RunConfig
-from curate.rundir import RunPaths, finalize, read_json, write_json
+from curate.rundir import finalize
 from curate.sample import FrameError, Sample, SampleError
 from curate.stats import TaskStats
+from curate.store import Store
 from manifests.schema import error_row, sample_row
 from manifests.writer import ManifestWriter
 from sharding.format import encode_sample, encode_thumbnail
@@ -64,27 +65,26 @@ def plan(cfg: RunConfig) -> list[dict]:
     return tasks
 
 
-def prepare_run_dir(cfg: RunConfig, tasks: list[dict], *, force: bool = False) -> RunPaths:
+RUN_FOLDERS = ("manifests", "shards", "thumbs", "logs", "_done", "report", ".staging")
+RUN_FILES = ("config.json", "plan.json", "index.json", "stats.json", "filters.json", "weights.parquet")
+
+
+def prepare_run_dir(cfg: RunConfig, tasks: list[dict], *, force: bool = False) -> Store:
     """Create the run directory, or check that an existing one was made by the same config and plan."""
-    paths = RunPaths(cfg.out)
-    config_path = os.path.join(cfg.out, "config.json")
-    if os.path.exists(config_path) and force:
-        for name in ("manifests", "shards", "thumbs", "_done", "report"):
-            shutil.rmtree(os.path.join(cfg.out, name), ignore_errors=True)
-        for name in ("config.json", "plan.json", "index.json", "stats.json", "filters.json"):
-            if os.path.exists(os.path.join(cfg.out, name)):
-                os.remove(os.path.join(cfg.out, name))
-    elif os.path.exists(config_path):
-        _check_same_run(cfg, tasks, config_path)
-    for directory in (paths.manifests, paths.shards, paths.thumbs, paths.done):
-        os.makedirs(directory, exist_ok=True)
-    write_json(config_path, {"config": cfg.to_dict(), "hash": cfg.hash()})
-    write_json(os.path.join(cfg.out, "plan.json"), {"source": cfg.source, "tasks": tasks})
-    return paths
+    store = Store(cfg.out)
+    if store.exists("config.json") and force:
+        for name in RUN_FOLDERS + RUN_FILES:
+            store.remove(name)
+    elif store.exists("config.json"):
+        _check_same_run(cfg, tasks, store)
+    store.makedirs("manifests", "shards", "thumbs", "logs", "_done")
+    store.write_json("config.json", {"config": cfg.to_dict(), "hash": cfg.hash()})
+    store.write_json("plan.json", {"source": cfg.source, "tasks": tasks})
+    return store
 
 
-def _check_same_run(cfg: RunConfig, tasks: list[dict], config_path: str) -> None:
-    old = read_json(config_path)
+def _check_same_run(cfg: RunConfig, tasks: list[dict], store: Store) -> None:
+    old = store.read_json("config.json")
     if old.get("hash") != cfg.hash():
         old_cfg = old.get("config", {})
         new_cfg = cfg.to_dict()
@@ -95,8 +95,7 @@ def _check_same_run(cfg: RunConfig, tasks: list[dict], config_path: str) -> None
             f"{cfg.out} was made with another config (changed: {', '.join(changed) or 'unknown'}); "
             "use another --out, or --force to start over"
         )
-    old_plan = read_json(os.path.join(cfg.out, "plan.json")).get("tasks")
-    if old_plan != tasks:
+    if store.read_json("plan.json").get("tasks") != tasks:
         raise RunDirError(f"{cfg.out}: the source's units changed since the run began; use --force to start over")
 
 
@@ -104,17 +103,21 @@ def _check_same_run(cfg: RunConfig, tasks: list[dict], config_path: str) -> None
 
 
 def run_task(cfg_dict: dict, task: dict, progress: Progress | None = None) -> dict:
-    """Run one task to completion and return its ``_done`` marker (also written to disk, last)."""
+    """Run one task to completion and return its ``_done`` marker (published last)."""
     cfg = RunConfig.from_dict(cfg_dict)
     adapter = adapters.get(cfg.source)
-    paths = RunPaths(cfg.out)
-    task_id = task["task"]
-    remove_unpublished(paths, adapter.NAME, task_id)
-    shards = ShardWriter(paths.shards, adapter.NAME, task_id, cfg.values["shard.max_bytes"])
-    thumbs = ShardWriter(paths.thumbs, adapter.NAME, task_id, 1 << 62) if cfg.values["run.thumbnails"] else None
-    manifest = ManifestWriter(paths.manifest(adapter.NAME, task_id))
-    stats = TaskStats()
-    budget = task.get("budget")
+    store = Store(cfg.out)
+    task_id, stem = task["task"], f"{adapter.NAME}-{task['task']:05d}"
+    remove_unpublished(store, stem)
+    staging = store.staging(task_id)
+    for folder in ("shards", "thumbs", "manifests", "logs"):
+        os.makedirs(os.path.join(staging, folder))
+    shards = ShardWriter(os.path.join(staging, "shards"), adapter.NAME, task_id, cfg.values["shard.max_bytes"])
+    thumbs = ShardWriter(os.path.join(staging, "thumbs"), adapter.NAME, task_id, 1 << 62) \
+        if cfg.values["run.thumbnails"] else None
+    manifest = ManifestWriter(os.path.join(staging, "manifests", f"{stem}.parquet"))
+    log = TaskLog(os.path.join(staging, "logs", f"{stem}.log"), task)
+    stats, budget = TaskStats(), task.get("budget")
     context = _Context(cfg, adapter.NAME, task_id, shards, thumbs, set())
     started = time.perf_counter()
     try:
@@ -123,6 +126,7 @@ def run_task(cfg_dict: dict, task: dict, progress: Progress | None = None) -> di
                 row = _process(item, unit, context)
                 manifest.add(row)
                 stats.count(row)
+                log.row(row)
                 if progress is not None:
                     progress(1)
                 if cfg.strict and row["status"] == "error":
@@ -132,24 +136,46 @@ def run_task(cfg_dict: dict, task: dict, progress: Progress | None = None) -> di
             if budget is not None and stats.seen >= budget:
                 break
         records = shards.close()
-        if thumbs is not None:
-            thumbs.close()
+        thumb_records = thumbs.close() if thumbs is not None else []
         manifest.close()
+        log.close(stats.to_dict(), time.perf_counter() - started)
     except BaseException:
         shards.abort()
         if thumbs is not None:
             thumbs.abort()
         raise
+    published = [f"shards/{r.name}" for r in records] + [f"thumbs/{r.name}" for r in thumb_records]
+    published += [f"manifests/{stem}.parquet", f"logs/{stem}.log"]
+    for rel in published:
+        store.publish(os.path.join(staging, rel), rel)
+    shutil.rmtree(staging, ignore_errors=True)
     marker = {
         "task": task_id,
         "units": task["units"],
-        "manifest": os.path.basename(manifest.path),
+        "manifest": f"{stem}.parquet",
+        "published": published,
         "shards": [r.to_dict() for r in records],
         "counts": stats.to_dict(),
         "seconds": round(time.perf_counter() - started, 3),
     }
-    write_json(paths.marker(task_id), marker)
+    store.write_json(f"_done/{task_id:05d}.json", marker)
     return marker
+
+
+class TaskLog:
+    """``logs/{source}-{task}.log``: when the task ran, every row that was not kept, its counters at the end."""
+
+    def __init__(self, path: str, task: dict) -> None:
+        self.file = open(path, "w")  # noqa: SIM115 - closed in close(), published with the task's files
+        self.file.write(f"task {task['task']} units {' '.join(task['units'])}\n")
+
+    def row(self, row: dict) -> None:
+        if row["status"] != "kept":
+            self.file.write(f"{row['status']} {row['key']}: {row['reason']}\n")
+
+    def close(self, counts: dict, seconds: float) -> None:
+        self.file.write(f"done in {seconds:.2f} s: {json.dumps(counts, sort_keys=True)}\n")
+        self.file.close()
 
 
 @dataclass
@@ -162,14 +188,12 @@ class _Context:
     keys: set[str]
 
 
-def remove_unpublished(paths: RunPaths, source: str, task: int) -> None:
-    """Delete whatever an earlier, unfinished attempt of this task left behind."""
-    stem = f"{source}-{task:05d}"
-    for directory in (paths.shards, paths.thumbs):
-        for path in glob.glob(os.path.join(directory, f"{stem}-*.tar*")):
-            os.remove(path)
-    for path in glob.glob(os.path.join(paths.manifests, f"{stem}.parquet*")):
-        os.remove(path)
+def remove_unpublished(store: Store, stem: str) -> None:
+    """Delete whatever an earlier, unfinished attempt of this task published without its marker."""
+    for pattern in (f"shards/{stem}-*.tar*", f"thumbs/{stem}-*.tar*", f"manifests/{stem}.parquet*",
+                    f"logs/{stem}.log"):
+        for rel in store.glob(pattern):
+            store.remove(rel)
 
 
 def _unit_items(adapter, cfg: RunConfig, unit: str) -> Iterator[Sample | FrameError]:
@@ -226,9 +250,10 @@ def run(cfg: RunConfig, *, force: bool = False, progress: Progress | None = None
     from curate.executor import run_tasks
 
     tasks = plan(cfg)
-    paths = prepare_run_dir(cfg, tasks, force=force)
-    pending = [t for t in tasks if not os.path.exists(paths.marker(t["task"]))]
-    run_tasks(run_task, cfg.to_dict(), pending, cfg.workers, progress=progress, on_done=on_task_done)
+    store = prepare_run_dir(cfg, tasks, force=force)
+    pending = [t for t in tasks if not store.exists(f"_done/{t['task']:05d}.json")]
+    run_tasks(run_task, cfg.to_dict(), pending, cfg.workers, progress=progress, on_done=on_task_done,
+              executor=cfg.executor, address=cfg.address)
     stats = finalize(cfg.out)
     stats["skipped_tasks"] = len(tasks) - len(pending)
     return stats

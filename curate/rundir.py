@@ -16,7 +16,7 @@ from typing import Any
 
 from curate.stats import reason_code
 from manifests.read import read_manifests
-from sharding.index import build_index, write_index
+from sharding.index import build_index
 
 
 @dataclass(frozen=True)
@@ -93,9 +93,13 @@ def manifest_stats(run_dir: str) -> tuple[dict, dict[str, list[str]]]:
 
 
 def finalize(run_dir: str) -> dict:
-    """Write ``index.json`` (from the tasks' markers, with skip lists from the manifests) and ``stats.json``."""
-    markers = done_markers(run_dir)
-    planned = read_json(os.path.join(run_dir, "plan.json"))["tasks"]
+    """Write ``index.json`` (from the tasks' markers, with skip lists from the manifests) and ``stats.json``
+    (the run directory may be any fsspec URL)."""
+    from curate.store import Store
+
+    store = Store(run_dir)
+    markers = [store.read_json(rel) for rel in store.glob("_done/*.json")]
+    planned = store.read_json("plan.json")["tasks"]
     stats, skip = manifest_stats(run_dir)
     records = []
     for record in (s for m in markers for s in m["shards"]):
@@ -103,7 +107,7 @@ def finalize(run_dir: str) -> dict:
         records.append({**record, "skip_keys": keys, "num_kept": record["count"] - len(keys)})
     index = build_index(records)
     index["num_kept"] = sum(r["num_kept"] for r in records)
-    write_index(run_dir, index)
+    store.write_json("index.json", index)
     stats.update(
         tasks_planned=len(planned),
         tasks_done=len(markers),
@@ -111,5 +115,5 @@ def finalize(run_dir: str) -> dict:
         shard_bytes=index["bytes"],
         focal_bins=index["focal_bins"],
     )
-    write_json(os.path.join(run_dir, "stats.json"), stats)
+    store.write_json("stats.json", stats)
     return stats

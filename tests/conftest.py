@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -42,3 +44,38 @@ def float_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("float") / "RUN"
     small_run(out, "shard.depth_precision=float32", "shard.rgb_format=png")
     return out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture()
+def s3(tmp_path):
+    """A real S3-compatible server (moto) on loopback, with one bucket; yields (env for clients, s3fs)."""
+    pytest.importorskip("s3fs")
+    pytest.importorskip("moto")
+    port = _free_port()
+    server = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    endpoint = f"http://127.0.0.1:{port}"
+    env = {"FSSPEC_S3_ENDPOINT_URL": endpoint, "AWS_ENDPOINT_URL": endpoint, "AWS_ACCESS_KEY_ID": "test",
+           "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEFAULT_REGION": "us-east-1"}
+    deadline = time.time() + 30
+    while time.time() < deadline:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            break
+        except OSError:
+            time.sleep(0.2)
+    import s3fs
+
+    fs = s3fs.S3FileSystem(endpoint_url=endpoint, key="test", secret="test")
+    fs.mkdir("curate-test")
+    yield env, fs
+    server.terminate()
+    server.wait(timeout=10)
+
+

@@ -114,7 +114,7 @@ def test_motion_compensation_moves_points_by_the_ego_motion():
 def test_ego_poses_interpolate_between_samples(dataset):
     root, times, _ = dataset
     (unit,) = argoverse2.list_units(root, OPTIONS)
-    poses = argoverse2.EgoPoses(os.path.join(root, unit))
+    poses = argoverse2.EgoPoses(root, unit)
     t0, t1 = int(poses.times[100]), int(poses.times[101])
     middle = poses.at((t0 + t1) // 2)
     assert np.allclose(middle[:3, 3], (poses.at(t0)[:3, 3] + poses.at(t1)[:3, 3]) / 2, atol=1e-3)
