@@ -14,6 +14,7 @@ from types import ModuleType
 
 SOURCES: dict[str, str] = {
     "argoverse2": "adapters.argoverse2",
+    "folder": "adapters.folder",
     "synthetic": "adapters.synthetic",
     "waymo": "adapters.waymo",
 }

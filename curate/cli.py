@@ -274,6 +274,21 @@ def stream(runs, weights, by, count, seed, epoch, rank, world, as_json) -> None:
 
 @main.command(cls=ListingCommand)
 @click.argument("run_dir")
+@click.option("--format", "fmt", default="folder", show_default=True, help="Output format (folder).")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Folder to write into.")
+def export(run_dir, fmt, out) -> None:
+    """Write RUN_DIR's kept samples in the folder format (read back with --source folder)."""
+    from curate.export import export as export_run
+
+    try:
+        count = export_run(run_dir, out, fmt)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+    click.echo(f"{count} samples written under {out}")
+
+
+@main.command(cls=ListingCommand)
+@click.argument("run_dir")
 @click.option("--quick", is_flag=True, help="Sizes and hashes only (no decoding).")
 def verify(run_dir, quick) -> None:
     """Re-read every shard of RUN_DIR (a path or URL): hashes, counts against the manifests, every field decoded."""

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 from typing import Any
 
 import numpy as np
@@ -117,6 +118,76 @@ def decode_depth_exr(data: bytes | str, channel: str | None = None) -> np.ndarra
     if pixels.ndim != 2:
         raise CodecError(f"EXR channel {name!r} has shape {pixels.shape}, expected H×W")
     return pixels.astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------- MoGe depth PNGs
+
+
+def png_text(data: bytes) -> dict[str, str]:
+    """The tEXt chunks of a PNG file (keyword → text)."""
+    import struct
+
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        raise CodecError("not a PNG file")
+    texts, position = {}, 8
+    while position + 8 <= len(data):
+        length, kind = struct.unpack(">I4s", data[position:position + 8])
+        body = data[position + 8: position + 8 + length]
+        if kind == b"tEXt" and b"\0" in body:
+            keyword, _, text = body.partition(b"\0")
+            texts[keyword.decode("latin-1")] = text.decode("latin-1")
+        if kind == b"IEND":
+            break
+        position += 12 + length
+    return texts
+
+
+def with_png_text(data: bytes, texts: dict[str, str]) -> bytes:
+    """A PNG file with tEXt chunks added right after its header chunk."""
+    import struct
+    import zlib
+
+    end_of_ihdr = 8 + 12 + struct.unpack(">I", data[8:12])[0]
+    chunks = b""
+    for keyword, text in texts.items():
+        body = keyword.encode("latin-1") + b"\0" + str(text).encode("latin-1")
+        chunks += struct.pack(">I", len(body)) + b"tEXt" + body + struct.pack(">I", zlib.crc32(b"tEXt" + body))
+    return data[:end_of_ihdr] + chunks + data[end_of_ihdr:]
+
+
+def encode_depth_moge(depth: np.ndarray) -> bytes:
+    """MoGe's 16-bit log depth PNG: 0 = unknown, 65535 = +inf, 1…65534 log-spaced between near and far (tEXt)."""
+    import cv2
+
+    finite = depth[np.isfinite(depth) & (depth > 0)]
+    near = max(float(finite.min()) if finite.size else 1.0, 1e-5)
+    far = max(1.1 * near, min(float(finite.max()) if finite.size else 1.0, near * 1e5))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.log(np.clip(depth, near, far) / near) / math.log(far / near)
+    codes = np.where(np.isfinite(depth) & (depth > 0), 1 + np.round(np.clip(t, 0, 1) * 65533), 0)
+    codes = np.where(np.isposinf(depth), 65535, codes).astype(np.uint16)
+    ok, buf = cv2.imencode(".png", codes)
+    if not ok:
+        raise CodecError("could not encode the depth PNG")
+    return with_png_text(buf.tobytes(), {"near": repr(near), "far": repr(far)})
+
+
+def decode_depth_moge(data: bytes) -> np.ndarray:
+    """MoGe's log depth PNG → float32 depth (NaN unknown, +inf sky), in the units it was written in."""
+    import cv2
+
+    texts = png_text(data)
+    if "near" not in texts or "far" not in texts:
+        raise CodecError("depth PNG has no near/far text chunks (not MoGe's log encoding)")
+    codes = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if codes is None or codes.dtype != np.uint16 or codes.ndim != 2:
+        raise CodecError("MoGe depth must be a single-channel 16-bit PNG")
+    near, far = float(texts["near"]), float(texts["far"])
+    t = (codes.astype(np.float64) - 1) / 65533
+    depth = (near ** (1 - t) * far ** t).astype(np.float32)
+    depth[codes == 0] = np.nan
+    depth[codes == 65535] = np.inf
+    return depth
 
 
 # --------------------------------------------------------------------------------------------------- meta

@@ -1,0 +1,138 @@
+"""The folder format and MoGe's instances: written here byte for byte, read back against known geometry."""
+
+import json
+
+import numpy as np
+import pytest
+
+from adapters import folder, synthetic
+from curate.codecs import encode_depth_exr, encode_depth_moge, encode_rgb
+from curate.config import resolve
+from curate.geometry import depth_to_points, transform_points
+from curate.run import run
+from manifests.read import read_manifests
+from sharding.format import iter_shard
+from sharding.index import read_index
+from tests.conftest import SMALL, run_cli
+
+OPTIONS = {**folder.OPTIONS}
+
+
+def truth(n=3):
+    opts = {**synthetic.OPTIONS, "resolutions": ["64x48"], "frames_per_scene": n}
+    return list(synthetic.read_unit("", "room_0000", opts))
+
+
+def write_sample(directory, sample, depth="exr", meta_extra=None, drop=()):
+    directory.mkdir(parents=True)
+    (directory / "image.png").write_bytes(encode_rgb(sample.rgb, "png"))
+    meta = {"intrinsics": sample.intrinsics.tolist(), "label_type": "synthetic", "metric": True,
+            "cam_to_world": sample.cam_to_world.tolist(), "gravity": sample.gravity.tolist(), "domain": "indoor"}
+    if depth == "exr":
+        (directory / "depth.exr").write_bytes(encode_depth_exr(sample.depth, "float32"))
+    elif depth == "npy":
+        np.save(directory / "depth.npy", sample.depth)
+    elif depth == "png_mm":
+        import cv2
+
+        mm = np.where(np.isfinite(sample.depth), np.round(sample.depth * 1000), 0).astype(np.uint16)
+        (directory / "depth.png").write_bytes(cv2.imencode(".png", mm)[1].tobytes())
+        meta["depth_unit"] = 0.001
+    meta.update(meta_extra or {})
+    for key in drop:
+        meta.pop(key)
+    (directory / "meta.json").write_text(json.dumps(meta))
+
+
+def read_all(root, **options):
+    opts = {**OPTIONS, **options}
+    return [item for unit in folder.list_units(str(root), opts) for item in folder.read_unit(str(root), unit, opts)]
+
+
+@pytest.mark.parametrize("depth, tolerance", [("exr", 0.0), ("npy", 0.0), ("png_mm", 0.0005)])
+def test_each_depth_encoding_gives_the_scene_geometry(tmp_path, depth, tolerance):
+    samples = truth()
+    for i, s in enumerate(samples):
+        write_sample(tmp_path / "scene" / f"view_{i}", s, depth)
+    read = read_all(tmp_path)
+    assert [r.key for r in read] == [f"folder/scene/view_{i}" for i in range(3)]
+    scene = synthetic.build_scene("room_0000", 0)
+    for r, s in zip(read, samples, strict=True):
+        r.validate()
+        assert np.array_equal(r.intrinsics, s.intrinsics) and np.array_equal(r.rgb, s.rgb)
+        np.testing.assert_allclose(r.depth, s.depth, atol=tolerance, equal_nan=True)
+        valid = np.isfinite(r.depth)
+        points = transform_points(r.cam_to_world, depth_to_points(r.depth, r.intrinsics)[valid])
+        assert scene.surface_distance(points).max() < 1.5 * tolerance + 1e-4  # depth error × ray length
+
+
+def test_moge_instances_with_normalised_intrinsics_and_log_depth(tmp_path):
+    samples = truth(2)
+    lines = []
+    for i, s in enumerate(samples):
+        d = tmp_path / "part" / f"inst{i}"
+        d.mkdir(parents=True)
+        (d / "image.jpg").write_bytes(encode_rgb(s.rgb, "jpg", 95))
+        (d / "depth.png").write_bytes(encode_depth_moge(s.depth))
+        k = s.intrinsics.copy()
+        k[0, 2] += 0.5  # MoGe: pixel centres at +0.5, then divided by the size
+        k[1, 2] += 0.5
+        k[0] /= 64
+        k[1] /= 48
+        (d / "meta.json").write_text(json.dumps({"intrinsics": k.tolist()}))
+        lines.append(f"part/inst{i}")
+    (tmp_path / ".index.txt").write_text("\n".join(lines) + "\n")
+    read = read_all(tmp_path, label_type="synthetic", metric="true")
+    for r, s in zip(read, samples, strict=True):
+        np.testing.assert_allclose(r.intrinsics, s.intrinsics, rtol=1e-12, atol=1e-9)
+        valid = np.isfinite(s.depth)
+        assert np.array_equal(valid, np.isfinite(r.depth))
+        assert np.abs(r.depth[valid] / s.depth[valid] - 1).max() < 2e-4  # MoGe's stated log step
+
+
+@pytest.mark.parametrize("case, words", [
+    ("no_intrinsics", "neither 'intrinsics'"),
+    ("no_unit", "must give 'depth_unit'"),
+    ("pickled", "refused to load"),
+    ("no_label", "lacks 'label_type'"),
+])
+def test_bad_samples_are_error_rows_saying_what_is_wrong(tmp_path, case, words):
+    s = truth(1)[0]
+    good, bad = tmp_path / "a_good", tmp_path / "b_bad"
+    write_sample(good, s)
+    if case == "no_intrinsics":
+        write_sample(bad, s, drop=("intrinsics",))
+    elif case == "no_unit":
+        write_sample(bad, s, "png_mm")
+        meta = json.loads((bad / "meta.json").read_text())
+        meta.pop("depth_unit")
+        (bad / "meta.json").write_text(json.dumps(meta))
+    elif case == "pickled":
+        write_sample(bad, s, "npy")
+        np.save(bad / "depth.npy", np.array([{"x": 1}], dtype=object), allow_pickle=True)
+    else:
+        write_sample(bad, s, drop=("label_type",))
+    good_item, bad_item = read_all(tmp_path)
+    assert good_item.validate() and words in bad_item.reason and "b_bad" in bad_item.reason
+
+
+def test_synthetic_run_export_and_folder_run_round_trip(tmp_path):
+    first = tmp_path / "RUN"
+    run(resolve("synthetic", str(first), workers=1, sets=[*SMALL, "shard.depth_precision=float32",
+                                                          "shard.rgb_format=png"]))
+    result = run_cli("export", str(first), "--out", str(tmp_path / "exported"))
+    assert result.returncode == 0 and "18 samples" in result.stdout
+    second = tmp_path / "RUN2"
+    run(resolve("folder", str(second), root=str(tmp_path / "exported"), workers=1,
+                sets=["folder.name=synthetic", "shard.depth_precision=float32", "shard.rgb_format=png"]))
+    def stored(run_dir):
+        return {s.key: s for name in [r["name"] for r in read_index(str(run_dir))["shards"]]
+                for s, _ in iter_shard(str(run_dir / "shards" / name))}
+    a, b = stored(first), stored(second)
+    assert set(a) == set(b) and len(a) == 18
+    for key in a:
+        assert np.array_equal(a[key].rgb, b[key].rgb) and np.array_equal(a[key].intrinsics, b[key].intrinsics)
+        assert np.array_equal(a[key].depth, b[key].depth, equal_nan=True)
+        assert np.array_equal(a[key].cam_to_world, b[key].cam_to_world)
+        assert (a[key].label_type, a[key].metric, a[key].domain) == (b[key].label_type, b[key].metric, b[key].domain)
+    assert {r["status"] for r in read_manifests(str(second)).to_pylist()} == {"kept"}
