@@ -15,7 +15,13 @@ from types import ModuleType
 SOURCES: dict[str, str] = {
     "argoverse2": "adapters.argoverse2",
     "folder": "adapters.folder",
+    "fsd": "adapters.fsd",
+    "irs": "adapters.irs",
+    "kenburns": "adapters.kenburns",
+    "matrixcity": "adapters.matrixcity",
+    "spring": "adapters.spring",
     "synthetic": "adapters.synthetic",
+    "urbansyn": "adapters.urbansyn",
     "waymo": "adapters.waymo",
 }
 REQUIRED = ("NAME", "OPTIONS", "list_units", "read_unit")

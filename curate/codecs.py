@@ -72,8 +72,8 @@ def read_image_file(path: str) -> np.ndarray:
 # -------------------------------------------------------------------------------------------------- depth
 
 
-def encode_depth_exr(depth: np.ndarray, precision: str = "half") -> bytes:
-    """H×W depth → single-channel ``Z`` OpenEXR bytes (ZIP). NaN and +inf are kept exactly."""
+def encode_depth_exr(depth: np.ndarray, precision: str = "half", channel: str = "Z") -> bytes:
+    """H×W depth → single-channel OpenEXR bytes (``Z`` unless told, ZIP). NaN and +inf are kept exactly."""
     import OpenEXR
 
     if precision not in DEPTH_PRECISIONS:
@@ -94,12 +94,12 @@ def encode_depth_exr(depth: np.ndarray, precision: str = "half") -> bytes:
         pixels = depth
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     buf = io.BytesIO()
-    OpenEXR.File(header, {"Z": np.ascontiguousarray(pixels)}).write(buf)
+    OpenEXR.File(header, {channel: np.ascontiguousarray(pixels)}).write(buf)
     return buf.getvalue()
 
 
 def decode_depth_exr(data: bytes | str, channel: str | None = None) -> np.ndarray:
-    """OpenEXR bytes (or a file path) → float32 H×W. Reads ``Z``, or ``channel``, or the only channel."""
+    """OpenEXR bytes (or a file path) → float32 H×W: ``channel``, else ``Z``, ``Y`` or ``R``, else the only one."""
     import OpenEXR
 
     try:
@@ -107,7 +107,7 @@ def decode_depth_exr(data: bytes | str, channel: str | None = None) -> np.ndarra
         channels = OpenEXR.File(source, separate_channels=True).channels()
     except Exception as exc:  # OpenEXR raises bare RuntimeErrors
         raise CodecError(f"not a readable OpenEXR file: {exc}") from exc
-    name = channel or ("Z" if "Z" in channels else None)
+    name = channel or next((c for c in ("Z", "Y", "R") if c in channels), None)
     if name is None:
         if len(channels) != 1:
             raise CodecError(f"EXR has channels {sorted(channels)}; say which one holds depth")

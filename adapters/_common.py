@@ -1,0 +1,50 @@
+"""Helpers the dataset adapters share (not a base class): turning a frame's files into a Sample or an error."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+
+import numpy as np
+
+from curate.codecs import CodecError
+from curate.sample import FrameError, Sample
+
+
+def frames(keys_and_readers: list[tuple[str, str, Callable[[], Sample]]]) -> Iterator[Sample | FrameError]:
+    """Yield each frame's Sample; a frame whose files cannot be read becomes a FrameError naming them."""
+    for key, scene, read in keys_and_readers:
+        try:
+            yield read()
+        except (OSError, ValueError, KeyError, IndexError, CodecError) as exc:
+            yield FrameError(key, f"frame_error: {exc}", scene=scene)
+
+
+def disparity_to_depth(disparity: np.ndarray, focal_times_baseline: float) -> np.ndarray:
+    """Planar depth z = f·B / d (f in pixels at the disparity's resolution); d ≤ 0 or non-finite → NaN."""
+    d = np.asarray(disparity, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(np.isfinite(d) & (d > 0), focal_times_baseline / d, np.nan)
+    return z.astype(np.float32)
+
+
+def require_valid(depth: np.ndarray, what: str) -> np.ndarray:
+    if not np.isfinite(depth).any() and not np.isposinf(depth).any():
+        raise ValueError(f"{what}: no valid depth")
+    return depth
+
+
+def key_part(text: str) -> str:
+    """A key component: characters outside [A-Za-z0-9_-] become '_'."""
+    import re
+
+    return re.sub(r"[^A-Za-z0-9_-]", "_", text) or "_"
+
+
+def decode(root: str, rel: str, decoder: Callable[[bytes], np.ndarray]) -> np.ndarray:
+    """Read ROOT/rel and decode it; any failure names the file."""
+    from adapters import _io
+
+    try:
+        return decoder(_io.read_bytes(root, rel))
+    except (OSError, ValueError, CodecError) as exc:
+        raise ValueError(f"{rel}: {exc}") from exc

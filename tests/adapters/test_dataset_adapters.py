@@ -1,0 +1,209 @@
+"""IRS, Ken Burns, UrbanSyn, MatrixCity, Spring and FSD: tiny datasets written here byte for byte in each
+documented encoding, from the synthetic generator's known geometry; each adapter must give that geometry back."""
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from adapters import fsd, irs, kenburns, matrixcity, spring, synthetic, urbansyn
+from curate.codecs import encode_depth_exr, encode_rgb
+from curate.geometry import depth_to_points, fov_to_focal, make_intrinsics, project_points, transform_points
+
+W, H = 128, 96
+
+
+def render(unit, k, pose=None, seed=0):
+    scene = synthetic.build_scene(unit, 0)
+    pose = pose if pose is not None else synthetic._camera_pose(scene, np.random.default_rng(seed))
+    rgb, depth = synthetic.render(scene, pose, k, H, W, np.random.default_rng(seed))
+    return rgb, depth, pose
+
+
+def read_all(module, root, **options):
+    opts = {**module.OPTIONS, **options}
+    return [i for u in module.list_units(str(root), opts) for i in module.read_unit(str(root), u, opts)]
+
+
+def truncate(path):
+    path.write_bytes(path.read_bytes()[:40])
+
+
+def test_irs_disparity_to_metric_depth(tmp_path):
+    k = make_intrinsics(480.0, 480.0, W / 2, H / 2)
+    scene_dir = tmp_path / "Home" / "ArchVizInterior03Data"
+    scene_dir.mkdir(parents=True)
+    truths = []
+    for i in (1, 2, 3):
+        rgb, depth, _ = render("room_0000", k, seed=i)
+        (scene_dir / f"l_{i:05d}.png").write_bytes(encode_rgb(rgb, "png"))
+        disparity = (0.1 * 480 / depth).astype(np.float32)
+        (scene_dir / f"d_{i:05d}.exr").write_bytes(encode_depth_exr(disparity, "float32", channel="R"))
+        truths.append(depth)
+    truncate(scene_dir / "d_00002.exr")
+    items = read_all(irs, tmp_path)
+    assert [type(i).__name__ for i in items] == ["Sample", "FrameError", "Sample"]
+    assert "d_00002.exr" in items[1].reason
+    for item, depth in ((items[0], truths[0]), (items[2], truths[2])):
+        item.validate()
+        assert np.array_equal(item.intrinsics, k) and item.metric and item.label_type == "synthetic"
+        np.testing.assert_allclose(item.depth, depth, rtol=1e-6)
+
+
+def test_kenburns_fov_and_relative_depth(tmp_path):
+    fov = 47.5
+    f = W / (2 * math.tan(math.radians(fov) / 2))
+    k = make_intrinsics(f, f, (W - 1) / 2, (H - 1) / 2)
+    (tmp_path / "asdf-flying").mkdir()
+    (tmp_path / "asdf-flying-depth").mkdir()
+    (tmp_path / "asdf-flying" / "00001-meta.json").write_text(json.dumps({"intSample": 1, "fltFov": fov}))
+    raw = {}
+    for n, view in enumerate(kenburns.VIEWS):
+        rgb, depth, _ = render("room_0003", k, seed=n)
+        raw[view] = depth * 1000  # millimetre-like raw units
+        raw[view][:2, :2] = 30000  # beyond the dataset's valid range
+        (tmp_path / "asdf-flying" / f"00001-{view}-image.png").write_bytes(encode_rgb(rgb, "png"))
+        (tmp_path / "asdf-flying-depth" / f"00001-{view}-depth.exr").write_bytes(
+            encode_depth_exr(raw[view], "float32"))
+    items = read_all(kenburns, tmp_path)
+    assert [i.key for i in items] == [f"kenburns/asdf-flying/{v}/00001" for v in kenburns.VIEWS]
+    for item in items:
+        view = item.key.split("/")[2]
+        assert not item.metric and np.allclose(item.intrinsics, k)
+        assert np.isnan(item.depth[:2, :2]).all()
+        np.testing.assert_array_equal(item.depth[2:, 2:], raw[view][2:, 2:])
+    truncate(tmp_path / "asdf-flying-depth" / "00001-br-depth.exr")
+    items = read_all(kenburns, tmp_path)
+    assert "00001-br-depth.exr" in items[1].reason and items[2].validate()
+
+
+def test_urbansyn_exr_scale_sky_and_sensor_intrinsics(tmp_path):
+    camera = {"focalLength_mm": 30.0, "sensorWidth_mm": 36.0, "sensorHeight_mm": 27.0}
+    k = make_intrinsics(30 / 36 * W, 30 / 27 * H, (W - 1) / 2, (H - 1) / 2)
+    for folder in ("rgb", "depth", "ss"):
+        (tmp_path / folder).mkdir()
+    (tmp_path / "camera_metadata.json").write_text(json.dumps(camera))
+    rgb, depth, _ = render("street_0001", k)
+    (tmp_path / "rgb" / "rgb_0001.png").write_bytes(encode_rgb(rgb, "png"))
+    stored = np.where(np.isinf(depth), 1.0, depth / 1e5).astype(np.float32)  # sky has some finite value
+    (tmp_path / "depth" / "depth_0001.exr.1").write_bytes(encode_depth_exr(stored, "float32", channel="Y"))
+    classes = np.where(np.isinf(depth), 10, 3).astype(np.uint8)
+    (tmp_path / "ss" / "ss_0001.png").write_bytes(cv2.imencode(".png", classes)[1].tobytes())
+    (item,) = read_all(urbansyn, tmp_path)
+    item.validate()
+    assert np.allclose(item.intrinsics, k)
+    assert np.array_equal(np.isinf(item.depth), np.isinf(depth)) and np.isinf(depth).any()
+    finite = np.isfinite(depth)
+    np.testing.assert_allclose(item.depth[finite], depth[finite], rtol=1e-6)
+    (tmp_path / "rgb" / "rgb_0002.png").write_bytes(encode_rgb(rgb, "png"))  # a frame whose depth is missing
+    items = read_all(urbansyn, tmp_path)
+    assert items[0].validate() and "depth_0002.exr is missing" in items[1].reason
+
+
+def reprojects(a, b):
+    """Median colour difference (0–255) between a's pixels and the pixels of b where a's 3D points project
+    with the two poses (points nearer than 100 m, b's image lossless). Textured surfaces make this sensitive
+    to a pixel's error in either pose or K; depth alone would not be on surfaces facing the camera."""
+    v0, u0 = np.nonzero(np.isfinite(a.depth) & (a.depth < 100))
+    world = transform_points(a.cam_to_world, depth_to_points(a.depth, a.intrinsics)[v0, u0])
+    u, v, z = project_points(transform_points(np.linalg.inv(b.cam_to_world), world), b.intrinsics)
+    h, w = b.depth.shape
+    cols, rows = np.floor(u + 0.5).astype(int), np.floor(v + 0.5).astype(int)
+    inside = (z > 0) & (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
+    diff = np.abs(a.rgb[v0[inside], u0[inside]].astype(int) - b.rgb[rows[inside], cols[inside]].astype(int))
+    return float(np.median(diff.mean(axis=1))), int(inside.sum())
+
+
+def test_matrixcity_cm_depth_saturation_and_nerf_poses(tmp_path):
+    f = 100.0
+    k = make_intrinsics(f, f, W / 2, H / 2)
+    block = tmp_path / "small_city" / "street" / "train" / "block_A"
+    depth_dir = tmp_path / "small_city" / "street" / "train_depth" / "block_A"
+    block.mkdir(parents=True)
+    depth_dir.mkdir(parents=True)
+    position = np.array([5.0, 0.5, 1.7])
+    poses = [synthetic.look_at(position + [i * 0.8, 0, 0], position + [i * 0.8 + 20, 2, 0.3]) for i in range(2)]
+    frames_meta, truths = [], []
+    for i, pose in enumerate(poses):
+        rgb, depth, _ = render("street_0001", k, pose)
+        (block / f"{i:04d}.png").write_bytes(encode_rgb(rgb, "png"))
+        cm = np.minimum(np.where(np.isinf(depth), 1e9, depth * 100), 65504).astype(np.float16).astype(np.float32)
+        (depth_dir / f"{i:04d}.exr").write_bytes(encode_depth_exr(cm, "half"))
+        nerf = pose @ np.diag([1.0, -1.0, -1.0, 1.0])
+        nerf[:3, :3] *= 100  # the block files scale rotations by 100
+        frames_meta.append({"file_path": f"./{i:04d}.png", "transform_matrix": nerf.tolist()})
+        truths.append((depth, pose))
+    (block / "transforms.json").write_text(json.dumps({"camera_angle_x": 2 * math.atan(W / 2 / f), "fl_x": f,
+                                                        "w": W, "h": H, "frames": frames_meta}))
+    items = read_all(matrixcity, tmp_path)
+    assert len(items) == 2
+    for item, (depth, pose) in zip(items, truths, strict=True):
+        item.validate()
+        assert np.allclose(item.cam_to_world, pose) and np.allclose(item.intrinsics, k)
+        near = depth < 600  # under the float16 saturation of 655 m
+        np.testing.assert_allclose(item.depth[near], depth[near], rtol=2e-3)  # half precision in cm
+        assert np.isnan(item.depth[~near]).all()  # saturated / sky: unknown, never 655 m
+    difference, count = reprojects(items[0], items[1])
+    assert count > 2000 and difference < 5  # a 0.6° or 0.3 m pose error gives > 8
+    truncate(depth_dir / "0001.exr")
+    items = read_all(matrixcity, tmp_path)
+    assert items[0].validate() and "train_depth/block_A/0001.exr" in items[1].reason
+
+
+def test_spring_double_resolution_disparity_sky_and_world_to_camera(tmp_path):
+    import h5py
+
+    seq = tmp_path / "train" / "0001"
+    for folder in ("frame_left", "disp1_left", "cam_data", "maps/skymap_left"):
+        (seq / folder).mkdir(parents=True)
+    k = make_intrinsics(120.0, 120.0, 63.5, 47.5)
+    position = np.array([3.0, -1.0, 1.8])
+    poses = [synthetic.look_at(position + [0, i * 0.5, 0], position + [30, i * 0.5 + 3, 1.0]) for i in range(2)]
+    intr, extr, truths = [], [], []
+    for i, pose in enumerate(poses, start=1):
+        rgb, depth, _ = render("street_0001", k, pose)
+        (seq / "frame_left" / f"frame_left_{i:04d}.png").write_bytes(encode_rgb(rgb, "png"))
+        disparity = np.where(np.isinf(depth), 0.0, 120.0 * 0.065 / depth)
+        with h5py.File(seq / "disp1_left" / f"disp1_left_{i:04d}.dsp5", "w") as f:
+            f["disparity"] = np.repeat(np.repeat(disparity, 2, 0), 2, 1).astype(np.float32)
+        sky = np.repeat(np.isinf(depth)[..., None], 3, 2).astype(np.uint8) * 255
+        (seq / "maps" / "skymap_left" / f"skymap_left_{i:04d}.png").write_bytes(encode_rgb(sky, "png"))
+        intr.append("120.0 120.0 63.5 47.5")
+        extr.append(" ".join(str(v) for v in np.linalg.inv(pose).ravel()))
+        truths.append((depth, pose))
+    (seq / "cam_data" / "intrinsics.txt").write_text("\n".join(intr) + "\n")
+    (seq / "cam_data" / "extrinsics.txt").write_text("\n".join(extr) + "\n")
+    items = read_all(spring, tmp_path)
+    for item, (depth, pose) in zip(items, truths, strict=True):
+        item.validate()
+        assert np.allclose(item.cam_to_world, pose) and np.array_equal(np.isinf(item.depth), np.isinf(depth))
+        finite = np.isfinite(depth)
+        np.testing.assert_allclose(item.depth[finite], depth[finite], rtol=1e-5)
+    difference, count = reprojects(items[0], items[1])
+    assert count > 2000 and difference < 5  # a 0.6° or 0.3 m pose error gives > 8
+    (seq / "disp1_left" / "disp1_left_0002.dsp5").write_bytes(b"not hdf5")
+    items = read_all(spring, tmp_path)
+    assert items[0].validate() and "disp1_left_0002.dsp5" in items[1].reason
+
+
+def test_fsd_rgb8_disparity_and_assumed_camera(tmp_path):
+    base = tmp_path / "scene_a" / "dataset" / "data" / "left"
+    (base / "rgb").mkdir(parents=True)
+    (base / "disparity").mkdir()
+    f = fov_to_focal(60.0, W)
+    k = make_intrinsics(f, f, (W - 1) / 2, (H - 1) / 2)
+    rgb, depth, _ = render("room_0000", k)
+    code = np.round(f / depth * 1000).astype(np.int64)  # disparity for the assumed baseline of 1
+    packed = np.stack([code // (255 * 255), (code // 255) % 255, code % 255], -1).astype(np.uint8)
+    (base / "rgb" / "0000.jpg").write_bytes(encode_rgb(rgb, "jpg"))
+    (base / "disparity" / "0000.png").write_bytes(encode_rgb(packed, "png"))
+    (item,) = read_all(fsd, tmp_path)
+    item.validate()
+    assert not item.metric and np.allclose(item.intrinsics, k) and item.lineage["assumed_hfov_deg"] == 60.0
+    np.testing.assert_allclose(item.depth, depth, rtol=1e-3)
+    assert fsd.decode_disparity(np.array([[[1, 2, 3]]], np.uint8))[0, 0] == pytest.approx((65025 + 510 + 3) / 1000)
+    truncate(base / "disparity" / "0000.png")
+    (bad,) = read_all(fsd, tmp_path)
+    assert "disparity/0000.png" in bad.reason
