@@ -56,8 +56,6 @@ def run_tasks(
     retries: int = 2,
 ) -> list[dict]:
     """Run ``fn(cfg_dict, task, progress=…)`` for every task; returns the markers in completion order."""
-    from curate.run import StrictError
-
     progress = progress or (lambda n: None)
     on_done = on_done or (lambda marker: None)
     markers: list[dict] = []
@@ -66,14 +64,7 @@ def run_tasks(
         _run_ray(fn, cfg_dict, tasks, workers, progress, on_done, markers, failures, address, retries)
     elif workers == 1 or len(tasks) <= 1:
         for task in tasks:
-            try:
-                markers.append(fn(cfg_dict, task, progress=progress))
-            except StrictError:
-                raise
-            except Exception as exc:
-                failures[task["task"]] = f"{type(exc).__name__}: {exc}"
-                continue
-            on_done(markers[-1])
+            _collect(lambda task=task: fn(cfg_dict, task, progress=progress), task, markers, failures, on_done)
     else:
         _run_pool(fn, cfg_dict, tasks, workers, progress, on_done, markers, failures)
     if failures:
@@ -81,9 +72,22 @@ def run_tasks(
     return markers
 
 
-def _run_pool(fn, cfg_dict, tasks, workers, progress, on_done, markers, failures) -> None:
+def _collect(result: Callable[[], dict], task: dict, markers: list, failures: dict, on_done) -> None:
+    """Record one task's outcome: its marker, or its error (a StrictError ends the whole run)."""
     from curate.run import StrictError
 
+    try:
+        marker = result()
+    except StrictError:
+        raise
+    except Exception as exc:  # a task's own error: recorded, the other tasks go on
+        failures[task["task"]] = f"{type(exc).__name__}: {exc}"
+        return
+    markers.append(marker)
+    on_done(marker)
+
+
+def _run_pool(fn, cfg_dict, tasks, workers, progress, on_done, markers, failures) -> None:
     ctx = mp.get_context("spawn")
     progress_queue = ctx.Queue()
     with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=ctx, initializer=_init_worker,
@@ -95,15 +99,7 @@ def _run_pool(fn, cfg_dict, tasks, workers, progress, on_done, markers, failures
                 finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
                 _drain(progress_queue, progress)
                 for future in finished:
-                    task = futures[future]
-                    try:
-                        markers.append(future.result())
-                    except StrictError:
-                        raise
-                    except Exception as exc:
-                        failures[task["task"]] = f"{type(exc).__name__}: {exc}"
-                        continue
-                    on_done(markers[-1])
+                    _collect(future.result, futures[future], markers, failures, on_done)
         except BaseException:
             pool.shutdown(wait=True, cancel_futures=True)
             raise
