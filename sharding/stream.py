@@ -323,15 +323,16 @@ class Stream:
                "metric": sample.metric, "domain": sample.domain, "meta": meta}
         if self.augment is not None:
             out = self.augment(out, np.random.default_rng([self.seed, self.epoch, position, 1]))
-        out["valid_mask"] = np.isfinite(out["depth"])
-        out["sky_mask"] = out["depth"] == np.inf
-        return out
+        return out  # masks are the depth's own codes: valid = finite, sky = +inf (the collate stacks them)
 
     def _read(self, row: int, shard: int):
         cat = self.catalogue
         handle = self._files.get(shard)
         if handle is None:
-            handle = self._files[shard] = cat.filesystems[shard].open(cat.shard_paths[shard], "rb")
+            from fsspec.implementations.local import LocalFileSystem
+
+            opener = open if isinstance(cat.filesystems[shard], LocalFileSystem) else cat.filesystems[shard].open
+            handle = self._files[shard] = opener(cat.shard_paths[shard], "rb")
         handle.seek(int(cat.offset[row]))
         data = handle.read(int(cat.size[row]))
         if len(data) != cat.size[row]:

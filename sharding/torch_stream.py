@@ -22,12 +22,13 @@ def collate(samples: list[dict], batch_index: int) -> dict:
     shapes = {s["depth"].shape for s in samples}
     if len(shapes) > 1:
         raise ValueError(f"samples of different sizes {sorted(shapes)} in one batch: augment to a fixed size")
+    depth = torch.from_numpy(np.stack([s["depth"] for s in samples]))
     return {
         "rgb": torch.from_numpy(np.stack([s["rgb"] for s in samples])).permute(0, 3, 1, 2).contiguous(),
-        "depth": torch.from_numpy(np.stack([s["depth"] for s in samples])),
+        "depth": depth,
         "intrinsics": torch.from_numpy(np.stack([s["intrinsics"] for s in samples])),
-        "valid_mask": torch.from_numpy(np.stack([s["valid_mask"] for s in samples])),
-        "sky_mask": torch.from_numpy(np.stack([s["sky_mask"] for s in samples])),
+        "valid_mask": torch.isfinite(depth),
+        "sky_mask": torch.isposinf(depth),
         "metric": torch.tensor([bool(s["metric"]) for s in samples]),
         "label_type": [s["label_type"] for s in samples],
         "key": [s["key"] for s in samples],
