@@ -16,11 +16,13 @@ SOURCES: dict[str, str] = {
     "argoverse2": "adapters.argoverse2",
     "folder": "adapters.folder",
     "fsd": "adapters.fsd",
+    "hypersim": "adapters.hypersim",
     "irs": "adapters.irs",
     "kenburns": "adapters.kenburns",
     "matrixcity": "adapters.matrixcity",
     "spring": "adapters.spring",
     "synthetic": "adapters.synthetic",
+    "taskonomy": "adapters.taskonomy",
     "urbansyn": "adapters.urbansyn",
     "waymo": "adapters.waymo",
 }
