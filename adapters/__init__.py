@@ -14,6 +14,7 @@ from types import ModuleType
 
 SOURCES: dict[str, str] = {
     "argoverse2": "adapters.argoverse2",
+    "blendedmvs": "adapters.blendedmvs",
     "folder": "adapters.folder",
     "fsd": "adapters.fsd",
     "hypersim": "adapters.hypersim",
@@ -22,6 +23,7 @@ SOURCES: dict[str, str] = {
     "matrixcity": "adapters.matrixcity",
     "spring": "adapters.spring",
     "synthetic": "adapters.synthetic",
+    "tartanair": "adapters.tartanair",
     "taskonomy": "adapters.taskonomy",
     "urbansyn": "adapters.urbansyn",
     "waymo": "adapters.waymo",

@@ -10,7 +10,8 @@ import pytest
 
 from adapters import fsd, irs, kenburns, matrixcity, spring, synthetic, urbansyn
 from curate.codecs import encode_depth_exr, encode_rgb
-from curate.geometry import depth_to_points, fov_to_focal, make_intrinsics, project_points, transform_points
+from curate.geometry import fov_to_focal, make_intrinsics
+from tests.adapters.checks import reprojects
 
 W, H = 128, 96
 
@@ -100,20 +101,6 @@ def test_urbansyn_exr_scale_sky_and_sensor_intrinsics(tmp_path):
     (tmp_path / "rgb" / "rgb_0002.png").write_bytes(encode_rgb(rgb, "png"))  # a frame whose depth is missing
     items = read_all(urbansyn, tmp_path)
     assert items[0].validate() and "depth_0002.exr is missing" in items[1].reason
-
-
-def reprojects(a, b):
-    """Median colour difference (0–255) between a's pixels and the pixels of b where a's 3D points project
-    with the two poses (points nearer than 100 m, b's image lossless). Textured surfaces make this sensitive
-    to a pixel's error in either pose or K; depth alone would not be on surfaces facing the camera."""
-    v0, u0 = np.nonzero(np.isfinite(a.depth) & (a.depth < 100))
-    world = transform_points(a.cam_to_world, depth_to_points(a.depth, a.intrinsics)[v0, u0])
-    u, v, z = project_points(transform_points(np.linalg.inv(b.cam_to_world), world), b.intrinsics)
-    h, w = b.depth.shape
-    cols, rows = np.floor(u + 0.5).astype(int), np.floor(v + 0.5).astype(int)
-    inside = (z > 0) & (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
-    diff = np.abs(a.rgb[v0[inside], u0[inside]].astype(int) - b.rgb[rows[inside], cols[inside]].astype(int))
-    return float(np.median(diff.mean(axis=1))), int(inside.sum())
 
 
 def test_matrixcity_cm_depth_saturation_and_nerf_poses(tmp_path):

@@ -1,0 +1,81 @@
+"""TartanAir v1 (castacks/tartanair_tools): synthetic environments, fixed pinhole camera, NED poses.
+
+Layout (dataset-formats.md §7): ``ROOT/{ENV}/{Easy|Hard}/{Pxxx}/image_left/{NNNNNN}_left.png``,
+``depth_left/{NNNNNN}_left_depth.npy``, ``pose_left.txt``. A unit is one trajectory ``ENV/Easy/P000``.
+
+- Intrinsics fixed (``data_type.md``): fx = fy = 320, cx = 320, cy = 240 at 640 × 480 (90° FOV).
+- Depth: ``.npy`` metres (read with ``allow_pickle=False``; any float dtype), planar (community answer in issue
+  #67). Sky is stored as a large finite value: ≥ ``sky_from_m`` (1000 m, as CUT3R masks it) becomes +inf.
+- Pose: one line per frame ``tx ty tz qx qy qz qw``, the camera body in the world, both **NED** (x forward,
+  y right, z down). OpenCV camera axes in the body are x_cv = y_body, y_cv = z_body, z_cv = x_body, so
+  ``cam_to_world = [R_wb · [[0,0,1],[1,0,0],[0,1,0]] | t]``; the world stays NED, so "down" is world +z.
+- Label synthetic, metric, domain in-the-wild.
+"""
+
+from __future__ import annotations
+
+import io
+import posixpath
+from collections.abc import Iterator
+
+import numpy as np
+
+from adapters import _io
+from adapters._common import decode, frames, require_valid
+from curate.codecs import decode_rgb
+from curate.geometry import make_intrinsics, quaternion_to_matrix
+from curate.sample import FrameError, Sample
+
+NAME = "tartanair"
+VERSION = "1"
+K = make_intrinsics(320.0, 320.0, 320.0, 240.0)
+CV_IN_BODY = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+OPTIONS = {"sky_from_m": 1000.0, "frame_stride": 1}
+
+
+def list_units(root: str, options: dict) -> list[str]:
+    return sorted(posixpath.dirname(p) for p in _io.glob(root, "*/*/*/pose_left.txt"))
+
+
+def ned_pose_to_opencv(tx, ty, tz, qx, qy, qz, qw) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3] = quaternion_to_matrix(qw, qx, qy, qz) @ CV_IN_BODY
+    pose[:3, 3] = [tx, ty, tz]
+    return pose
+
+
+def _npy(data: bytes) -> np.ndarray:
+    array = np.load(io.BytesIO(data), allow_pickle=False)
+    if array.dtype.kind != "f" or array.ndim != 2:
+        raise ValueError(f"expected a 2-D float array, got {array.dtype} {array.shape}")
+    return array
+
+
+def read_unit(root: str, unit: str, options: dict) -> Iterator[Sample | FrameError]:
+    poses = [[float(v) for v in line.split()] for line in _io.read_bytes(root, f"{unit}/pose_left.txt").decode()
+             .splitlines() if line.strip()]
+    names = [posixpath.basename(p)[: -len("_left.png")] for p in _io.glob(root, f"{unit}/image_left/*_left.png")]
+    scene = unit.replace("/", "_")
+    jobs = []
+    for number in names[:: max(1, int(options["frame_stride"]))]:
+        key = f"{NAME}/{scene}/left/{number}"
+        jobs.append((key, scene, lambda n=number, key=key: _sample(root, unit, scene, n, key, poses, options)))
+    yield from frames(jobs)
+
+
+def _sample(root, unit, scene, number, key, poses, options) -> Sample:
+    index = int(number)
+    if index >= len(poses) or len(poses[index]) != 7:
+        raise ValueError(f"pose_left.txt has no 7-number line for frame {number}")
+    rgb = decode(root, f"{unit}/image_left/{number}_left.png", decode_rgb)
+    depth_rel = f"{unit}/depth_left/{number}_left_depth.npy"
+    depth = decode(root, depth_rel, _npy).astype(np.float32)
+    depth[depth >= options["sky_from_m"]] = np.inf
+    depth = require_valid(depth, depth_rel)
+    if depth.shape != rgb.shape[:2] or depth.shape != (480, 640):
+        raise ValueError(f"{number}: image {rgb.shape[:2]} / depth {depth.shape}, TartanAir frames are 640×480")
+    pose = ned_pose_to_opencv(*poses[index])
+    return Sample(key=key, rgb=rgb, depth=depth, intrinsics=K.copy(), label_type="synthetic", metric=True,
+                  source=NAME, scene=scene, domain="in-the-wild", cam_to_world=pose,
+                  gravity=pose[:3, :3].T @ np.array([0.0, 0.0, 1.0]),
+                  lineage={"depth": depth_rel, "pose_line": index, "adapter": f"{NAME} v{VERSION}"})

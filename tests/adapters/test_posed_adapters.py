@@ -1,0 +1,103 @@
+"""TartanAir and BlendedMVS: tiny datasets written in their documented encodings from known geometry, read back;
+poses checked against the truth and between frames."""
+
+import numpy as np
+import pytest
+
+from adapters import blendedmvs, synthetic, tartanair
+from curate.codecs import decode_rgb, encode_rgb
+from curate.geometry import make_intrinsics
+from tests.adapters.checks import reprojects
+
+
+def matrix_to_quaternion(r):
+    """(w, x, y, z) of a rotation matrix (Shepperd's method), written out here, independent of the adapters."""
+    w = np.sqrt(max(0.0, 1 + r[0, 0] + r[1, 1] + r[2, 2])) / 2
+    x = np.copysign(np.sqrt(max(0.0, 1 + r[0, 0] - r[1, 1] - r[2, 2])) / 2, r[2, 1] - r[1, 2])
+    y = np.copysign(np.sqrt(max(0.0, 1 - r[0, 0] + r[1, 1] - r[2, 2])) / 2, r[0, 2] - r[2, 0])
+    z = np.copysign(np.sqrt(max(0.0, 1 - r[0, 0] - r[1, 1] + r[2, 2])) / 2, r[1, 0] - r[0, 1])
+    return w, x, y, z
+
+
+def views(unit, k, w, h, n=2):
+    scene = synthetic.build_scene(unit, 0)
+    out = []
+    for i in range(n):
+        position = np.array([0.4 * i - 0.5, 0.3, 1.5])
+        pose = synthetic.look_at(position, position + [2.0, 0.6 - 0.2 * i, -0.3])
+        rgb, depth = synthetic.render(scene, pose, k, h, w, np.random.default_rng(i))
+        out.append((rgb, depth, pose))
+    return out
+
+
+def test_tartanair_ned_poses_fixed_k_and_sky(tmp_path):
+    traj = tmp_path / "abandonedfactory" / "Easy" / "P000"
+    (traj / "image_left").mkdir(parents=True)
+    (traj / "depth_left").mkdir()
+    ned_from_zup = np.diag([1.0, -1.0, -1.0])  # world x forward, y right, z down
+    lines, truth = [], []
+    for i, (rgb, depth, pose) in enumerate(views("street_0001", tartanair.K, 640, 480)):
+        (traj / "image_left" / f"{i:06d}_left.png").write_bytes(encode_rgb(rgb, "png"))
+        np.save(traj / "depth_left" / f"{i:06d}_left_depth.npy", np.where(np.isinf(depth), 10000.0, depth))
+        body = ned_from_zup @ pose[:3, :3] @ tartanair.CV_IN_BODY.T  # camera body (NED axes) in the NED world
+        w, x, y, z = matrix_to_quaternion(body)
+        t = ned_from_zup @ pose[:3, 3]
+        lines.append(f"{t[0]} {t[1]} {t[2]} {x} {y} {z} {w}")
+        expected = np.eye(4)
+        expected[:3, :3], expected[:3, 3] = ned_from_zup @ pose[:3, :3], t
+        truth.append((depth, expected, pose))
+    (traj / "pose_left.txt").write_text("\n".join(lines) + "\n")
+    items = [i for u in tartanair.list_units(str(tmp_path), tartanair.OPTIONS)
+             for i in tartanair.read_unit(str(tmp_path), u, tartanair.OPTIONS)]
+    assert len(items) == 2
+    for item, (depth, expected, pose) in zip(items, truth, strict=True):
+        item.validate()
+        assert np.allclose(item.cam_to_world, expected, atol=1e-9)
+        assert np.allclose(item.gravity, pose[:3, :3].T @ [0, 0, -1])  # "down" in the camera, any world frame
+        assert np.array_equal(np.isinf(item.depth), np.isinf(depth)) and np.isinf(depth).any()
+        finite = np.isfinite(depth)
+        np.testing.assert_allclose(item.depth[finite], depth[finite], rtol=1e-6)
+    difference, count = reprojects(items[0], items[1])
+    assert count > 2000 and difference < 5
+    (traj / "depth_left" / "000001_left_depth.npy").write_bytes(b"\x93NUMPY truncated")
+    items = list(tartanair.read_unit(str(tmp_path), "abandonedfactory/Easy/P000", tartanair.OPTIONS))
+    assert items[0].validate() and "000001_left_depth.npy" in items[1].reason
+
+
+def test_blendedmvs_pfm_bottom_up_and_mvsnet_cams(tmp_path):
+    pid = "5a3ca9cb270f0e3f14d0eddb"
+    for folder in ("blended_images", "cams", "rendered_depth_maps"):
+        (tmp_path / pid / folder).mkdir(parents=True)
+    k = make_intrinsics(96.0, 96.0, 63.5, 47.5)
+    truth = []
+    for i, (rgb, depth, pose) in enumerate(views("room_0003", k, 128, 96)):
+        (tmp_path / pid / "blended_images" / f"{i:08d}.jpg").write_bytes(encode_rgb(rgb, "jpg", 98))
+        (tmp_path / pid / "blended_images" / f"{i:08d}.png").write_bytes(encode_rgb(rgb, "png"))
+        scaled = depth * 3.7  # an arbitrary reconstruction scale
+        scaled[:3, :3] = 0  # an empty mesh region
+        h, w = scaled.shape
+        header = f"Pf\n{w} {h}\n-1.000000\n".encode()  # little-endian, bottom row first (written by hand here)
+        (tmp_path / pid / "rendered_depth_maps" / f"{i:08d}.pfm").write_bytes(
+            header + scaled[::-1].astype("<f4").tobytes())
+        w2c = np.linalg.inv(pose)
+        w2c[:3, 3] *= 3.7
+        cam = "extrinsic\n" + "\n".join(" ".join(f"{v:.12f}" for v in row) for row in w2c)
+        cam += "\n\nintrinsic\n" + "\n".join(" ".join(f"{v:.6f}" for v in row) for row in k) + "\n\n425.0 2.5\n"
+        (tmp_path / pid / "cams" / f"{i:08d}_cam.txt").write_text(cam)
+        truth.append((scaled, w2c))
+    options = blendedmvs.OPTIONS
+    items = [i for u in blendedmvs.list_units(str(tmp_path), options)
+             for i in blendedmvs.read_unit(str(tmp_path), u, options)]
+    for item, (scaled, w2c) in zip(items, truth, strict=True):
+        item.validate()
+        assert not item.metric and item.label_type == "sfm" and np.allclose(item.intrinsics, k)
+        assert np.isnan(item.depth[:3, :3]).all()
+        np.testing.assert_array_equal(item.depth[3:, 3:], scaled[3:, 3:])  # rows flipped back, little-endian
+        assert np.allclose(item.cam_to_world, np.linalg.inv(w2c))
+    assert blendedmvs.read_pfm(blendedmvs.write_pfm(truth[0][0])).tolist() == truth[0][0].tolist()
+    with pytest.raises(ValueError, match="only one-channel"):
+        blendedmvs.read_pfm(b"PF\n2 2\n-1\n" + bytes(48))
+    for item, png in zip(items, ("00000000.png", "00000001.png"), strict=True):  # lossless copies for the check
+        item.rgb = decode_rgb((tmp_path / pid / "blended_images" / png).read_bytes())
+    difference, count = reprojects(items[0], items[1])
+    assert count > 2000 and difference < 5
