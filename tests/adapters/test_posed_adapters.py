@@ -124,7 +124,7 @@ def test_structured3d_mm_depth_half_angle_fov_and_eye_up_pose(tmp_path):
         (folder / "camera_pose.txt").write_text(" ".join(f"{v:.9f}" for v in [*eye, *toward, *up, xfov, yfov, 1]))
         truth.append((depth, pose))
     items = list(structured3d.read_unit(str(tmp_path), "scene_00000", structured3d.OPTIONS))
-    assert [i.key for i in items] == ["structured3d/scene_00000/room485142/full0", "structured3d/scene_00000/room485142/full1"]
+    assert [i.key for i in items] == [f"structured3d/scene_00000/room485142/full{i}" for i in range(2)]
     for item, (depth, pose) in zip(items, truth, strict=True):
         item.validate()
         assert np.allclose(item.intrinsics, k) and np.allclose(item.cam_to_world, pose, atol=1e-6)
