@@ -14,13 +14,16 @@ from types import ModuleType
 
 SOURCES: dict[str, str] = {
     "argoverse2": "adapters.argoverse2",
+    "arkitscenes": "adapters.arkitscenes",
     "blendedmvs": "adapters.blendedmvs",
+    "dynamic_replica": "adapters.dynamic_replica",
     "folder": "adapters.folder",
     "fsd": "adapters.fsd",
     "hypersim": "adapters.hypersim",
     "irs": "adapters.irs",
     "kenburns": "adapters.kenburns",
     "matrixcity": "adapters.matrixcity",
+    "midair": "adapters.midair",
     "mvs_synth": "adapters.mvs_synth",
     "spring": "adapters.spring",
     "structured3d": "adapters.structured3d",

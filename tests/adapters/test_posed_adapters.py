@@ -163,3 +163,131 @@ def test_mvs_synth_left_handed_extrinsics_and_tenth_scale(tmp_path):
         np.testing.assert_allclose(item.depth[finite], depth[finite], rtol=1e-6)
     difference, count = reprojects(items[0], items[1])
     assert count > 2000 and difference < 5
+
+
+def test_dynamic_replica_pytorch3d_cameras_ndc_intrinsics_and_float16_png(tmp_path):
+    import gzip
+    import json
+
+    import cv2
+
+    from adapters import dynamic_replica
+
+    w, h = 128, 96
+    k = make_intrinsics(90.0, 90.0, 63.0, 48.5)
+    s = min(w, h) / 2
+    flip = np.diag([-1.0, -1.0, 1.0])
+    records, truth = [], []
+    (tmp_path / "train" / "seqA" / "images").mkdir(parents=True)
+    (tmp_path / "train" / "seqA" / "depths").mkdir()
+    for i, (rgb, depth, pose) in enumerate(views("room_0000", k, w, h)):
+        (tmp_path / "train" / "seqA" / "images" / f"{i:04d}.png").write_bytes(encode_rgb(rgb, "png"))
+        bits = np.where(np.isfinite(depth), depth, 0).astype(np.float16).view(np.uint16)
+        (tmp_path / "train" / "seqA" / "depths" / f"{i:04d}.png").write_bytes(cv2.imencode(".png", bits)[1].tobytes())
+        r_cv, t_cv = pose[:3, :3], -pose[:3, :3].T @ pose[:3, 3]  # x_cam = R_cvᵀ x_world + T_cv
+        viewpoint = {"R": (r_cv @ flip).tolist(), "T": (t_cv @ flip).tolist(), "intrinsics_format": "ndc_isotropic",
+                     "focal_length": [90.0 / s, 90.0 / s],
+                     "principal_point": [(w / 2 - 0.5 - 63.0) / s, (h / 2 - 0.5 - 48.5) / s]}
+        records.append({"sequence_name": "seqA", "frame_number": i, "camera_name": "left",
+                        "image": {"path": f"seqA/images/{i:04d}.png", "size": [h, w]},
+                        "depth": {"path": f"seqA/depths/{i:04d}.png"}, "viewpoint": viewpoint})
+        truth.append((depth, pose))
+    (tmp_path / "train" / "frame_annotations_train.jgz").write_bytes(gzip.compress(json.dumps(records).encode()))
+    (unit,) = dynamic_replica.list_units(str(tmp_path), dynamic_replica.OPTIONS)
+    items = list(dynamic_replica.read_unit(str(tmp_path), unit, dynamic_replica.OPTIONS))
+    for item, (depth, pose) in zip(items, truth, strict=True):
+        item.validate()
+        assert np.allclose(item.intrinsics, k) and np.allclose(item.cam_to_world, pose)
+        np.testing.assert_allclose(item.depth, depth, rtol=2.0**-11)
+    difference, count = reprojects(items[0], items[1])
+    assert count > 2000 and difference < 5
+
+
+def test_arkitscenes_world_to_camera_traj_mm_depth_and_larger_rgb(tmp_path):
+    import cv2
+
+    from adapters import arkitscenes
+    from curate.geometry import resize_intrinsics
+
+    video = "41069025"
+    frames_dir = tmp_path / "Training" / video / f"{video}_frames"
+    for folder in ("wide", "wide_intrinsics", "lowres_depth"):
+        (frames_dir / folder).mkdir(parents=True)
+    k = make_intrinsics(100.0, 100.0, 63.5, 47.5)  # at the depth's 128 × 96
+    k_wide = resize_intrinsics(k, 2, 2)  # the colour stream at 256 × 192
+    lines, truth = [], []
+    for i, (rgb, depth, pose) in enumerate(views("room_0003", k_wide, 256, 192)):
+        stamp = f"{10 + i * 0.1:.3f}"
+        (frames_dir / "wide" / f"{video}_{stamp}.png").write_bytes(encode_rgb(rgb, "png"))
+        (frames_dir / "wide_intrinsics" / f"{video}_{stamp}.pincam").write_text(
+            f"256 192 {k_wide[0, 0]} {k_wide[1, 1]} {k_wide[0, 2]} {k_wide[1, 2]}")
+        small = cv2.resize(depth, (128, 96), interpolation=cv2.INTER_NEAREST_EXACT)
+        mm = np.where(np.isfinite(small), np.round(small * 1000), 0).astype(np.uint16)
+        (frames_dir / "lowres_depth" / f"{video}_{stamp}.png").write_bytes(cv2.imencode(".png", mm)[1].tobytes())
+        w2c = np.linalg.inv(pose)
+        qw, qx, qy, qz = matrix_to_quaternion(w2c[:3, :3])
+        angle = 2 * np.arccos(np.clip(qw, -1, 1))
+        axis = np.array([qx, qy, qz]) / max(np.sin(angle / 2), 1e-12)
+        lines.append(f"{stamp} {' '.join(str(v) for v in axis * angle)} {' '.join(str(v) for v in w2c[:3, 3])}")
+        truth.append((small, pose))
+    (tmp_path / "Training" / video / "lowres_wide.traj").write_text("\n".join(lines) + "\n")
+    options = {**arkitscenes.OPTIONS, "rgb": "wide"}
+    (unit,) = arkitscenes.list_units(str(tmp_path), options)
+    items = list(arkitscenes.read_unit(str(tmp_path), unit, options))
+    for item, (depth, pose) in zip(items, truth, strict=True):
+        item.validate()
+        assert item.rgb.shape == (96, 128, 3) and np.allclose(item.intrinsics, k)  # resized to the depth, K exact
+        assert np.allclose(item.cam_to_world, pose, atol=1e-9)  # the .traj was world → camera: inverted
+        np.testing.assert_allclose(item.depth, depth, atol=0.0005)
+    difference, count = reprojects(items[0], items[1])
+    assert count > 500 and difference < 8
+    late = {**options, "max_pose_gap_s": 0.001}
+    (frames_dir / "lowres_depth" / f"{video}_10.050.png").write_bytes(
+        (frames_dir / "lowres_depth" / f"{video}_10.000.png").read_bytes())
+    wide = frames_dir / "wide"
+    (wide / f"{video}_10.050.png").write_bytes((wide / f"{video}_10.000.png").read_bytes())
+    (frames_dir / "wide_intrinsics" / f"{video}_10.050.pincam").write_text("256 192 200 200 127.5 95.5")
+    reasons = [getattr(i, "reason", "") for i in arkitscenes.read_unit(str(tmp_path), unit, late)]
+    assert any("no trajectory sample within" in r for r in reasons)
+
+
+def test_midair_float16_disparity_ned_poses_and_four_times_ground_truth(tmp_path):
+    import cv2
+    import h5py
+
+    from adapters import midair
+
+    w = h = 96
+    k = make_intrinsics(w / 2, w / 2, w / 2, h / 2)
+    condition = tmp_path / "Kite_training" / "sunny"
+    (condition / "color_left" / "trajectory_0000").mkdir(parents=True)
+    (condition / "stereo_disparity" / "trajectory_0000").mkdir(parents=True)
+    ned_from_zup = np.diag([1.0, -1.0, -1.0])
+    positions, attitudes, colour, disparity_paths, truth = [], [], [], [], []
+    for i, (rgb, depth, pose) in enumerate(views("street_0001", k, w, h)):
+        c, d = f"color_left/trajectory_0000/{i:06d}.JPEG", f"stereo_disparity/trajectory_0000/{i:06d}.PNG"
+        (condition / c).write_bytes(encode_rgb(rgb, "png"))
+        disparity = np.where(np.isfinite(depth), 512.0 / depth, 0).astype(np.float16).view(np.uint16)
+        (condition / d).write_bytes(cv2.imencode(".png", disparity)[1].tobytes())
+        body = ned_from_zup @ pose[:3, :3] @ midair.CV_IN_BODY.T
+        for _ in range(4):  # ground truth at four times the camera rate
+            positions.append(ned_from_zup @ pose[:3, 3])
+            attitudes.append(matrix_to_quaternion(body))
+        colour.append(c)
+        disparity_paths.append(d)
+        truth.append((depth, pose))
+    with h5py.File(condition / "sensor_records.hdf5", "w") as f:
+        f["trajectory_0000/camera_data/color_left"] = np.array(colour, dtype="S")
+        f["trajectory_0000/camera_data/stereo_disparity"] = np.array(disparity_paths, dtype="S")
+        f["trajectory_0000/groundtruth/position"] = np.array(positions)
+        f["trajectory_0000/groundtruth/attitude"] = np.array(attitudes)
+    (unit,) = midair.list_units(str(tmp_path), midair.OPTIONS)
+    items = list(midair.read_unit(str(tmp_path), unit, midair.OPTIONS))
+    for item, (depth, pose) in zip(items, truth, strict=True):
+        item.validate()
+        assert np.allclose(item.gravity, pose[:3, :3].T @ [0, 0, -1])  # camera-frame "down", world-independent
+        assert np.allclose(item.cam_to_world[:3, 3], ned_from_zup @ pose[:3, 3])
+        finite = np.isfinite(depth)
+        np.testing.assert_allclose(item.depth[finite], depth[finite], rtol=2e-3)  # float16 disparity
+    difference, count = reprojects(items[0], items[1])
+    assert count > 1000 and difference < 6

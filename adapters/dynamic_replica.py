@@ -1,0 +1,106 @@
+"""Dynamic Replica (facebookresearch/dynamic_stereo): synthetic indoor sequences with people and animals.
+
+Annotations (dataset-formats.md §16): ``ROOT/{split}/frame_annotations_{split}.jgz`` — a gzip'd JSON list of
+per-frame records (PyTorch3D implicitron ``FrameAnnotation``) with ``sequence_name``, ``frame_number``,
+``camera_name``, ``image.path``/``image.size`` ([H, W]), ``depth.path`` (relative to ``ROOT/{split}``) and
+``viewpoint`` {``R``, ``T``, ``focal_length``, ``principal_point``, ``intrinsics_format``}. A unit is
+``{split}/{sequence}``.
+
+- Depth: 16-bit PNG holding **float16 bit patterns** (``_load_16big_png_depth``: uint16 → float16), planar
+  metres; 0 and non-finite → unknown.
+- Intrinsics are NDC: ``ndc_isotropic`` scales by s = min(W, H)/2, ``ndc_norm_image_bounds`` by (W/2, H/2);
+  f_px = f_ndc·s, c_px = (W/2, H/2) − c_ndc·s (NDC x points left, y up), then −0.5 to our pixel centres.
+- Pose: PyTorch3D world-to-view ``X_view = X_world · R + T`` (row vectors; view axes x left, y up, z forward).
+  Flipping the first two columns of R and entries of T gives OpenCV axes; ``cam_to_world = [R' | −R'·T']``.
+  Gravity unknown (None). Label synthetic, metric, domain indoor.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+from collections.abc import Iterator
+from functools import lru_cache
+
+import numpy as np
+
+from adapters import _io
+from adapters._common import decode, frames, key_part, require_valid
+from curate.codecs import decode_rgb
+from curate.geometry import make_intrinsics
+from curate.sample import FrameError, Sample
+
+NAME = "dynamic_replica"
+VERSION = "1"
+FLIP_XY = np.diag([-1.0, -1.0, 1.0])
+OPTIONS = {"cameras": ["left"], "frame_stride": 1}
+
+
+@lru_cache(maxsize=4)
+def annotations(root: str, split: str) -> tuple[dict, ...]:
+    data = _io.read_bytes(root, f"{split}/frame_annotations_{split}.jgz")
+    return tuple(json.loads(gzip.decompress(data)))
+
+
+def list_units(root: str, options: dict) -> list[str]:
+    units = set()
+    for path in _io.glob(root, "*/frame_annotations_*.jgz"):
+        split = path.split("/")[0]
+        units.update(f"{split}/{record['sequence_name']}" for record in annotations(root, split))
+    return sorted(units)
+
+
+def read_float16_png(data: bytes) -> np.ndarray:
+    import cv2
+
+    codes = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if codes is None or codes.dtype != np.uint16 or codes.ndim != 2:
+        raise ValueError("expected a single-channel 16-bit PNG")
+    depth = codes.view(np.float16).astype(np.float32)
+    depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
+    return depth
+
+
+def intrinsics(viewpoint: dict, width: int, height: int) -> np.ndarray:
+    if viewpoint.get("intrinsics_format", "ndc_norm_image_bounds") == "ndc_isotropic":
+        sx = sy = min(width, height) / 2
+    else:
+        sx, sy = width / 2, height / 2
+    (fx, fy), (px, py) = viewpoint["focal_length"], viewpoint["principal_point"]
+    return make_intrinsics(fx * sx, fy * sy, width / 2 - px * sx - 0.5, height / 2 - py * sy - 0.5)
+
+
+def camera_to_world(viewpoint: dict) -> np.ndarray:
+    r = np.asarray(viewpoint["R"], np.float64) @ FLIP_XY
+    t = np.asarray(viewpoint["T"], np.float64) @ FLIP_XY
+    pose = np.eye(4)
+    pose[:3, :3] = r
+    pose[:3, 3] = -r @ t
+    return pose
+
+
+def read_unit(root: str, unit: str, options: dict) -> Iterator[Sample | FrameError]:
+    split, sequence = unit.split("/", 1)
+    records = sorted((r for r in annotations(root, split) if r["sequence_name"] == sequence
+                      and r.get("camera_name", "left") in options["cameras"]),
+                     key=lambda r: (r.get("camera_name", "left"), r["frame_number"]))
+    scene = key_part(sequence)
+    jobs = []
+    for record in records[:: max(1, int(options["frame_stride"]))]:
+        key = f"{NAME}/{scene}/{key_part(record.get('camera_name', 'left'))}/{record['frame_number']:06d}"
+        jobs.append((key, scene, lambda r=record, key=key: _sample(root, split, r, key, scene)))
+    yield from frames(jobs)
+
+
+def _sample(root, split, record, key, scene) -> Sample:
+    rgb = decode(root, f"{split}/{record['image']['path']}", decode_rgb)
+    depth_rel = f"{split}/{record['depth']['path']}"
+    depth = require_valid(decode(root, depth_rel, read_float16_png), depth_rel)
+    h, w = depth.shape
+    if rgb.shape[:2] != (h, w):
+        raise ValueError(f"{record['image']['path']}: {rgb.shape[:2]} vs depth {(h, w)}")
+    viewpoint = record["viewpoint"]
+    return Sample(key=key, rgb=rgb, depth=depth, intrinsics=intrinsics(viewpoint, w, h), label_type="synthetic",
+                  metric=True, source=NAME, scene=scene, domain="indoor", cam_to_world=camera_to_world(viewpoint),
+                  lineage={"depth": depth_rel, "image": f"{split}/{record['image']['path']}",
+                           "adapter": f"{NAME} v{VERSION}"})
