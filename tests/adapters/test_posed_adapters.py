@@ -291,3 +291,17 @@ def test_midair_float16_disparity_ned_poses_and_four_times_ground_truth(tmp_path
         np.testing.assert_allclose(item.depth[finite], depth[finite], rtol=2e-3)  # float16 disparity
     difference, count = reprojects(items[0], items[1])
     assert count > 1000 and difference < 6
+
+
+def test_an_all_invalid_depth_map_is_an_error_row_naming_the_file(tmp_path):
+    import cv2
+
+    from adapters import structured3d
+
+    folder = tmp_path / "scene_00001" / "2D_rendering" / "7" / "perspective" / "full" / "0"
+    folder.mkdir(parents=True)
+    (folder / "rgb_rawlight.png").write_bytes(encode_rgb(np.zeros((8, 8, 3), np.uint8), "png"))
+    (folder / "depth.png").write_bytes(cv2.imencode(".png", np.zeros((8, 8), np.uint16))[1].tobytes())
+    (folder / "camera_pose.txt").write_text("0 0 0 1 0 0 0 0 1 0.5 0.5 1")
+    (item,) = list(structured3d.read_unit(str(tmp_path), "scene_00001", structured3d.OPTIONS))
+    assert "depth.png: no valid depth" in item.reason
