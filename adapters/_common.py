@@ -48,3 +48,24 @@ def decode(root: str, rel: str, decoder: Callable[[bytes], np.ndarray]) -> np.nd
         return decoder(_io.read_bytes(root, rel))
     except (OSError, ValueError, CodecError) as exc:
         raise ValueError(f"{rel}: {exc}") from exc
+
+
+def read_png_u16(data: bytes) -> np.ndarray:
+    """A single-channel 16-bit PNG as stored (uint16 codes); anything else is an error."""
+    import cv2
+
+    codes = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if codes is None or codes.dtype != np.uint16 or codes.ndim != 2:
+        raise ValueError("expected a single-channel 16-bit PNG")
+    return codes
+
+
+def png_u16_depth(data: bytes, metres_per_code: float, invalid_code: int) -> np.ndarray:
+    """Integer-coded depth PNG → float32 metres, ``invalid_code`` → NaN."""
+    codes = read_png_u16(data)
+    return np.where(codes == invalid_code, np.nan, codes * metres_per_code).astype(np.float32)
+
+
+def png_float16(data: bytes) -> np.ndarray:
+    """A 16-bit PNG whose codes are float16 bit patterns (Mid-Air, Dynamic Replica) → float32."""
+    return read_png_u16(data).view(np.float16).astype(np.float32)

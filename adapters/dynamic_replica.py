@@ -25,7 +25,7 @@ from functools import lru_cache
 import numpy as np
 
 from adapters import _io
-from adapters._common import decode, frames, key_part, require_valid
+from adapters._common import decode, frames, key_part, png_float16, require_valid
 from curate.codecs import decode_rgb
 from curate.geometry import make_intrinsics
 from curate.sample import FrameError, Sample
@@ -51,12 +51,8 @@ def list_units(root: str, options: dict) -> list[str]:
 
 
 def read_float16_png(data: bytes) -> np.ndarray:
-    import cv2
-
-    codes = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if codes is None or codes.dtype != np.uint16 or codes.ndim != 2:
-        raise ValueError("expected a single-channel 16-bit PNG")
-    depth = codes.view(np.float16).astype(np.float32)
+    """Float16-bits depth PNG → metres; 0 and non-finite → unknown."""
+    depth = png_float16(data)
     depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
     return depth
 

@@ -32,6 +32,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from adapters import _io
+from adapters._common import png_u16_depth
 from curate.codecs import CodecError, decode_depth_exr, decode_depth_moge, decode_rgb, png_text
 from curate.sample import DOMAINS, LABEL_TYPES, FrameError, Sample
 
@@ -122,15 +123,9 @@ def _depth(root: str, rel: str, meta: dict) -> np.ndarray:
     elif "near" in png_text(data):
         depth = decode_depth_moge(data)
     else:
-        import cv2
-
-        codes = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-        if codes is None or codes.dtype != np.uint16 or codes.ndim != 2:
-            raise MetaError(f"{path}: a PNG depth must be single-channel 16-bit")
         if "depth_unit" not in meta:
             raise MetaError(f"{path} is 16-bit integers: meta.json must give 'depth_unit' (metres per unit)")
-        depth = np.where(codes == 0, np.nan, codes.astype(np.float64))
-        return (depth * float(meta["depth_unit"])).astype(np.float32)
+        return png_u16_depth(data, float(meta["depth_unit"]), 0)
     return (depth.astype(np.float64) * float(meta.get("depth_unit", 1.0))).astype(np.float32)
 
 

@@ -24,7 +24,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from adapters import _io
-from adapters._common import decode, disparity_to_depth, frames, require_valid
+from adapters._common import decode, disparity_to_depth, frames, png_float16, require_valid
 from curate.codecs import decode_rgb
 from curate.geometry import make_intrinsics, quaternion_to_matrix
 from curate.sample import FrameError, Sample
@@ -51,15 +51,6 @@ def list_units(root: str, options: dict) -> list[str]:
     return sorted(units)
 
 
-def read_float16_png(data: bytes) -> np.ndarray:
-    import cv2
-
-    codes = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if codes is None or codes.dtype != np.uint16 or codes.ndim != 2:
-        raise ValueError("expected a single-channel 16-bit PNG")
-    return codes.view(np.float16).astype(np.float32)
-
-
 def read_unit(root: str, unit: str, options: dict) -> Iterator[Sample | FrameError]:
     if options["depth_from"] not in DEPTH_FROM:
         raise ValueError(f"midair.depth_from {options['depth_from']!r}: choose one of {', '.join(DEPTH_FROM)}")
@@ -84,7 +75,7 @@ def _sample(root, condition, scene, i, key, colour, maps, positions, attitudes, 
     if 4 * i >= len(positions):
         raise ValueError(f"frame {i} has no ground truth sample {4 * i}")
     rgb = decode(root, f"{condition}/{colour[i]}", decode_rgb)
-    raw = decode(root, f"{condition}/{maps[i]}", read_float16_png)
+    raw = decode(root, f"{condition}/{maps[i]}", png_float16)
     depth = disparity_to_depth(raw, 512.0) if options["depth_from"] == "disparity" else raw
     depth = require_valid(np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float32),
                           f"{condition}/{maps[i]}")

@@ -22,7 +22,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from adapters import _io
-from adapters._common import decode, frames, require_valid
+from adapters._common import decode, frames, png_u16_depth, require_valid
 from curate.codecs import decode_rgb
 from curate.geometry import make_intrinsics
 from curate.sample import FrameError, Sample
@@ -38,12 +38,8 @@ def list_units(root: str, options: dict) -> list[str]:
 
 
 def read_depth_mm(data: bytes) -> np.ndarray:
-    import cv2
-
-    codes = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if codes is None or codes.dtype != np.uint16 or codes.ndim != 2:
-        raise ValueError("expected a single-channel 16-bit PNG")
-    return np.where(codes == 0, np.nan, codes / 1000.0).astype(np.float32)
+    """Millimetre PNG → metres, 0 → unknown."""
+    return png_u16_depth(data, 0.001, 0)
 
 
 def camera(line: str, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:

@@ -25,7 +25,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from adapters import _io
-from adapters._common import decode, frames, require_valid
+from adapters._common import decode, frames, png_u16_depth, require_valid
 from curate.codecs import decode_rgb
 from curate.geometry import make_intrinsics
 from curate.sample import FrameError, Sample
@@ -43,12 +43,7 @@ def list_units(root: str, options: dict) -> list[str]:
 
 def read_depth_png(data: bytes) -> np.ndarray:
     """Taskonomy 16-bit depth → metres (NaN where 65535)."""
-    import cv2
-
-    codes = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if codes is None or codes.dtype != np.uint16 or codes.ndim != 2:
-        raise ValueError("expected a single-channel 16-bit PNG")
-    return np.where(codes == INVALID, np.nan, codes / UNITS_PER_M).astype(np.float32)
+    return png_u16_depth(data, 1 / UNITS_PER_M, INVALID)
 
 
 def read_unit(root: str, unit: str, options: dict) -> Iterator[Sample | FrameError]:
