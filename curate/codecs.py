@@ -49,10 +49,11 @@ def decode_rgb(data: bytes) -> np.ndarray:
     """JPEG or PNG bytes → uint8 H×W×3 RGB. Grey images are expanded; alpha is dropped."""
     import cv2
 
-    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    rgb_flag = getattr(cv2, "IMREAD_COLOR_RGB", None)  # OpenCV ≥ 4.11 decodes straight to RGB (same pixels)
+    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR if rgb_flag is None else rgb_flag)
     if arr is None:
         raise CodecError(f"not a decodable JPEG/PNG image ({len(data)} bytes)")
-    return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
+    return arr if rgb_flag is not None else cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
 
 
 def read_image_file(path: str) -> np.ndarray:
