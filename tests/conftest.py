@@ -9,9 +9,14 @@ import sys
 import time
 
 import pytest
+from hypothesis import settings
 
 from curate.config import resolve
 from curate.run import run
+
+# Property tests are judged on their examples, not on wall time: a busy 2-core CI machine must not fail them.
+settings.register_profile("curate", deadline=None)
+settings.load_profile("curate")
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SMALL = ("synthetic.resolutions=96x72,64x48,72x96", "synthetic.scenes=6", "synthetic.frames_per_scene=3",
