@@ -159,7 +159,7 @@ def _as_flag_value(value) -> str:
 
 
 @main.command(name="filter", cls=ListingCommand)
-@click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("run_dir")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="A new filter threshold, e.g. --set filters.blur.max=0.6 (repeatable).")
 def filter_command(run_dir, sets) -> None:
@@ -171,13 +171,15 @@ def filter_command(run_dir, sets) -> None:
         result = refilter(run_dir, sets)
     except ConfigError as exc:
         raise click.UsageError(str(exc)) from None
+    except FileNotFoundError as exc:
+        raise click.UsageError(f"{run_dir} is not a curate run directory ({exc})") from None
     changes = ", ".join(f"{k} {v}" for k, v in result["changes"].items()) or "no decision changed"
     totals = result["stats"]["totals"]
     click.echo(f"{changes}; now kept {totals['kept']}, dropped {totals['dropped']}, error {totals['error']}")
 
 
 @main.command(cls=ListingCommand)
-@click.argument("runs", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False))
+@click.argument("runs", nargs=-1, required=True)
 @click.option("--benchmarks", default="nyuv2,kitti,eth3d,ibims1,ddad,diode,hammer", show_default=True,
               help="Benchmark presets (configs/benchmarks.toml), comma-separated.")
 @click.option("--benchmark-dir", "benchmark_dirs", multiple=True, type=click.Path(exists=True, file_okay=False),
@@ -207,6 +209,8 @@ def focal(runs, benchmarks, benchmark_dirs, benchmark_view, target, mix, clip, e
                            tolerance=tolerance, resolution=(w, h), balance=balance, out=out)
     except (BenchmarkError, FocalError) as exc:
         raise click.UsageError(str(exc)) from None
+    except FileNotFoundError as exc:
+        raise click.UsageError(f"not a curate run directory ({exc})") from None
     except ValueError:
         raise click.UsageError(f"--resolution {resolution!r}: expected WIDTHxHEIGHT") from None
     out_console = Console()
@@ -294,7 +298,10 @@ def verify(run_dir, quick) -> None:
     """Re-read every shard of RUN_DIR (a path or URL): hashes, counts against the manifests, every field decoded."""
     from curate.verify import verify as verify_run
 
-    problems, summary = verify_run(run_dir, quick=quick)
+    try:
+        problems, summary = verify_run(run_dir, quick=quick)
+    except FileNotFoundError as exc:
+        raise click.UsageError(f"{run_dir} is not a complete curate run directory ({exc})") from None
     for problem in problems:
         click.echo(problem)
     what = "sizes and hashes" if quick else "hashes, counts and every decoded field"

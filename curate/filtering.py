@@ -11,6 +11,7 @@ Changing the depth range itself (``filters.depth_range.range`` or ``mode``) chan
 from __future__ import annotations
 
 import os
+import shutil
 from collections import Counter
 
 import pyarrow as pa
@@ -18,7 +19,8 @@ import pyarrow.parquet as pq
 
 import filters
 from curate.config import ConfigError, check_value, parse_value, schema_for
-from curate.rundir import finalize, read_json, write_json
+from curate.rundir import finalize
+from curate.store import Store
 from manifests.read import manifest_paths
 from manifests.schema import SCHEMA
 
@@ -30,11 +32,11 @@ def new_values(run_dir: str, sets: list[str] | tuple[str, ...]) -> dict:
     """The run's config values (after any earlier `curate filter`) with new ``filters.*`` settings applied."""
     import adapters
 
-    config = read_json(os.path.join(run_dir, "config.json"))["config"]
+    store = Store(run_dir)
+    config = store.read_json("config.json")["config"]
     values = dict(config["values"])
-    previous = os.path.join(run_dir, "filters.json")
-    if os.path.exists(previous):
-        values.update(read_json(previous)["values"])
+    if store.exists("filters.json"):
+        values.update(store.read_json("filters.json")["values"])
     schema = schema_for(adapters.get(config["source"]))
     for item in sets:
         key, sep, text = item.partition("=")
@@ -51,9 +53,11 @@ def new_values(run_dir: str, sets: list[str] | tuple[str, ...]) -> dict:
 def refilter(run_dir: str, sets: list[str] | tuple[str, ...]) -> dict:
     """Re-decide every kept or dropped row; returns the counts of changes and the new stats."""
     values = new_values(run_dir, sets)
+    store = Store(run_dir)
+    staging = store.staging("filter")
     changes: Counter = Counter()
     for path in manifest_paths(run_dir):
-        rows = pq.read_table(path).to_pylist()
+        rows = pq.read_table(path, filesystem=store.fs).to_pylist()
         for row in rows:
             if row["status"] == "error":
                 continue
@@ -64,12 +68,12 @@ def refilter(run_dir: str, sets: list[str] | tuple[str, ...]) -> dict:
             if (status, reason) != (row["status"], row["reason"]):
                 changes[f"{row['status']}→{status}"] += 1
             row["status"], row["reason"] = status, reason
-        tmp = path + ".tmp"
-        pq.write_table(pa.Table.from_pylist(rows, schema=SCHEMA), tmp, compression="zstd")
-        os.replace(tmp, path)
+        name = path.rsplit("/", 1)[1]
+        pq.write_table(pa.Table.from_pylist(rows, schema=SCHEMA), os.path.join(staging, name), compression="zstd")
+        store.publish(os.path.join(staging, name), f"manifests/{name}")
+    shutil.rmtree(staging, ignore_errors=True)
     filter_values = {k: v for k, v in values.items() if k.startswith("filters.")}
-    history_path = os.path.join(run_dir, "filters.json")
-    history = read_json(history_path)["history"] if os.path.exists(history_path) else []
-    write_json(history_path, {"values": filter_values, "history": [*history, {"set": list(sets)}]})
+    history = store.read_json("filters.json")["history"] if store.exists("filters.json") else []
+    store.write_json("filters.json", {"values": filter_values, "history": [*history, {"set": list(sets)}]})
     stats = finalize(run_dir)
     return {"changes": dict(sorted(changes.items())), "stats": stats}

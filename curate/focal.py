@@ -201,18 +201,19 @@ def pixel_focal(fx: np.ndarray, width: np.ndarray, height: np.ndarray, resolutio
 
 
 def write_weights(runs: list[str], corpus: Corpus, weights: np.ndarray, bins: np.ndarray, ess: float) -> None:
-    """``RUN/weights.parquet`` (key, source, weight, focal_bin) per run; per-bin and per-shard sums in its index."""
-    from curate.rundir import write_json
-    from sharding.index import read_index
+    """``RUN/weights.parquet`` (key, source, weight, focal_bin) per run; per-bin and per-shard sums in its index.
+    Runs may be local or fsspec URLs (the parquet is written locally, then published)."""
+    from curate.store import Store
 
     for run_index, run in enumerate(runs):
+        store = Store(run)
         mine = corpus.runs == run_index
         table = pa.table({"key": corpus.keys[mine], "source": corpus.sources[mine],
                           "weight": weights[mine], "focal_bin": bins[mine].astype(np.int32)})
-        tmp = os.path.join(run, "weights.parquet.tmp")
-        pq.write_table(table, tmp, compression="zstd")
-        os.replace(tmp, os.path.join(run, "weights.parquet"))
-        index = read_index(run)
+        local = os.path.join(store.staging("weights"), "weights.parquet")
+        pq.write_table(table, local, compression="zstd")
+        store.publish(local, "weights.parquet")
+        index = store.read_json("index.json")
         per_bin = np.bincount(bins[mine], weights=weights[mine], minlength=len(EDGES) - 1)
         per_shard: dict[str, float] = {}
         for shard, w in zip(corpus.shards[mine], weights[mine], strict=True):
@@ -223,4 +224,4 @@ def write_weights(runs: list[str], corpus: Corpus, weights: np.ndarray, bins: np
             "file": "weights.parquet", "quantity": "fx/width", "bin_edges": EDGES.tolist(),
             "weight_per_bin": per_bin.tolist(), "ess_frac": ess,
         }
-        write_json(os.path.join(run, "index.json"), index)
+        store.write_json("index.json", index)

@@ -58,16 +58,32 @@ def run_focal(runs: list[str], benchmarks: list[Benchmark], *, target: str = "mi
         "render_plan": F.render_plan(bins, q),
     }
     F.write_weights(runs, corpus, weights, bins, ess)
-    report_dir = out or os.path.join(runs[0], "report")
-    os.makedirs(report_dir, exist_ok=True)
-    write_json(os.path.join(report_dir, "focal.json"), result)
-    write_json(os.path.join(report_dir, "render_plan.json"), {
+    _write_report(result, benchmarks, runs[0], out)
+    return result
+
+
+REPORT_FILES = ("focal.json", "render_plan.json", "focal.png", "focal.html")
+
+
+def _write_report(result: dict, benchmarks: list[Benchmark], run: str, out: str | None) -> None:
+    """The report files into ``out``, or into RUN/report (written locally, then published for a URL run)."""
+    import tempfile
+
+    from curate.store import Store
+
+    store = Store(run)
+    local_dir = out or (store.path("report") if store.local else tempfile.mkdtemp(prefix="curate-report-"))
+    os.makedirs(local_dir, exist_ok=True)
+    write_json(os.path.join(local_dir, "focal.json"), result)
+    write_json(os.path.join(local_dir, "render_plan.json"), {
         "quantity": "fx/width", "target": result["target"], "corpus_samples": result["samples"],
         "bands": result["render_plan"], "total": sum(b["count"] for b in result["render_plan"])})
-    _plot(result, benchmarks, os.path.join(report_dir, "focal.png"))
-    with open(os.path.join(report_dir, "focal.html"), "w") as f:
+    _plot(result, benchmarks, os.path.join(local_dir, "focal.png"))
+    with open(os.path.join(local_dir, "focal.html"), "w") as f:
         f.write(_html(result))
-    return result
+    if out is None and not store.local:
+        for name in REPORT_FILES:
+            store.publish(os.path.join(local_dir, name), f"report/{name}")
 
 
 def _weights(corpus: F.Corpus, bins: np.ndarray, q: np.ndarray, clip: float, balance: str) -> np.ndarray:

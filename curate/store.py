@@ -62,14 +62,15 @@ class Store:
             for rel in rels:
                 os.makedirs(self.path(rel), exist_ok=True)
 
-    def staging(self, task: int) -> str:
-        """An empty local folder for a task's files before they are published."""
+    def staging(self, task: int | str) -> str:
+        """An empty local folder for a task's (or another writer's) files before they are published."""
+        name = f"{task:05d}" if isinstance(task, int) else task
         if self.local:
-            folder = self.path(".staging", f"{task:05d}")
+            folder = self.path(".staging", name)
             shutil.rmtree(folder, ignore_errors=True)
             os.makedirs(folder)
             return folder
-        return tempfile.mkdtemp(prefix=f"curate-task-{task:05d}-")
+        return tempfile.mkdtemp(prefix=f"curate-{name}-")
 
     def publish(self, local_path: str, rel: str) -> None:
         """Move a finished local file to its final place in the run directory."""

@@ -230,3 +230,10 @@ def test_inspect_writes_rgb_depth_and_a_point_cloud(half_run, tmp_path):
     assert f"element vertex {int(np.isfinite(sample.depth).sum())}" in header
     missing = run_cli("inspect", str(half_run), "--key", "synthetic/nope", "--out", str(tmp_path / "x"))
     assert missing.returncode == 2 and "not in the manifests" in missing.stderr
+
+
+@pytest.mark.parametrize("command", [["filter", "NOPE", "--set", "filters.blur.max=0.5"], ["verify", "NOPE"],
+                                     ["focal", "NOPE"]])
+def test_commands_on_a_missing_run_directory_say_so(command, tmp_path):
+    result = run_cli(*command, cwd=str(tmp_path))
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr

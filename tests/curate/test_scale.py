@@ -99,6 +99,14 @@ def test_a_run_on_s3_verifies_and_a_flipped_byte_is_named(s3, reference):
     remote = {f"shards/{p.rsplit('/', 1)[1]}": hashlib.sha256(fs.cat(p)).hexdigest()
               for p in fs.glob("curate-test/runs/demo/shards/*.tar")}
     assert remote == local  # the same bytes as a local run
+    focal = run_cli("focal", url, "--ess-floor", "0.05", env_extra=env)
+    assert focal.returncode == 0, focal.stderr
+    assert fs.exists("curate-test/runs/demo/weights.parquet") and fs.exists("curate-test/runs/demo/report/focal.png")
+    refilter = run_cli("filter", url, "--set", "filters.blur.max=0.0", env_extra=env)
+    assert refilter.returncode == 0 and "kept→dropped 30" in refilter.stdout, refilter.stderr
+    import json
+
+    assert json.loads(fs.cat("curate-test/runs/demo/index.json"))["num_kept"] == 0
     victim = sorted(fs.glob("curate-test/runs/demo/shards/*.tar"))[0]
     data = bytearray(fs.cat(victim))
     data[100] ^= 0x01
