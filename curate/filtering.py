@@ -50,8 +50,9 @@ def new_values(run_dir: str, sets: list[str] | tuple[str, ...]) -> dict:
     return values
 
 
-def refilter(run_dir: str, sets: list[str] | tuple[str, ...]) -> dict:
-    """Re-decide every kept or dropped row; returns the counts of changes and the new stats."""
+def refilter(run_dir: str, sets: list[str] | tuple[str, ...], *, record: bool = True) -> dict:
+    """Re-decide every kept or dropped row; returns the counts of changes and the new stats. ``record=False``
+    re-applies the thresholds already in ``filters.json`` without adding to its history."""
     values = new_values(run_dir, sets)
     store = Store(run_dir)
     staging = store.staging("filter")
@@ -74,6 +75,8 @@ def refilter(run_dir: str, sets: list[str] | tuple[str, ...]) -> dict:
     shutil.rmtree(staging, ignore_errors=True)
     filter_values = {k: v for k, v in values.items() if k.startswith("filters.")}
     history = store.read_json("filters.json")["history"] if store.exists("filters.json") else []
-    store.write_json("filters.json", {"values": filter_values, "history": [*history, {"set": list(sets)}]})
+    if record:
+        history = [*history, {"set": list(sets)}]
+    store.write_json("filters.json", {"values": filter_values, "history": history})
     stats = finalize(run_dir)
     return {"changes": dict(sorted(changes.items())), "stats": stats}

@@ -254,6 +254,10 @@ def run(cfg: RunConfig, *, force: bool = False, progress: Progress | None = None
     pending = [t for t in tasks if not store.exists(f"_done/{t['task']:05d}.json")]
     run_tasks(run_task, cfg.to_dict(), pending, cfg.workers, progress=progress, on_done=on_task_done,
               executor=cfg.executor, address=cfg.address)
+    if pending and store.exists("filters.json"):  # a `curate filter` came before: its thresholds hold for all
+        from curate.filtering import refilter
+
+        refilter(cfg.out, [], record=False)
     stats = finalize(cfg.out)
     stats["skipped_tasks"] = len(tasks) - len(pending)
     return stats

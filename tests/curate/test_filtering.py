@@ -91,3 +91,14 @@ def test_thumbnails_cover_every_sample_that_was_not_an_error(tmp_path):
     small_run(out, limit=5)
     keys = [k for path in sorted((out / "thumbs").iterdir()) for k, rgb in iter_thumbnails(str(path))]
     assert sorted(keys) == sorted(statuses(out)) and len(keys) == 5
+
+
+def test_tasks_redone_after_a_filter_follow_the_filters_thresholds(tmp_path):
+    out = tmp_path / "RUN"
+    small_run(out)
+    refilter(str(out), ["filters.blur.max=0.0"])
+    (out / "_done" / "00001.json").unlink()  # as if that task had died and is redone
+    small_run(out)
+    assert set(statuses(out).values()) == {("dropped", "blur_high")}
+    history = json.loads((out / "filters.json").read_text())["history"]
+    assert history == [{"set": ["filters.blur.max=0.0"]}]
