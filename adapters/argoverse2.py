@@ -25,7 +25,15 @@ import numpy as np
 
 from adapters import _io
 from curate.codecs import CodecError, decode_rgb
-from curate.geometry import interpolate_pose, make_intrinsics, pose_matrix, quaternion_to_matrix, splat_depth
+from curate.geometry import (
+    interpolate_pose,
+    make_intrinsics,
+    pose_matrix,
+    project_points,
+    quaternion_to_matrix,
+    splat_depth,
+    transform_points,
+)
 from curate.sample import FrameError, Sample
 
 NAME = "argoverse2"
@@ -93,19 +101,13 @@ def read_sweep(root: str, rel: str) -> np.ndarray:
 
 def motion_compensate(points: np.ndarray, city_from_ego_sweep: np.ndarray, city_from_ego_image: np.ndarray):
     """Ego-frame points at the sweep's time → ego frame at the image's time (static world assumed)."""
-    transform = np.linalg.inv(city_from_ego_image) @ city_from_ego_sweep
-    return points @ transform[:3, :3].T + transform[:3, 3]
+    return transform_points(np.linalg.inv(city_from_ego_image) @ city_from_ego_sweep, points)
 
 
 def project(points_ego: np.ndarray, ego_from_camera: np.ndarray, k: np.ndarray, width: int, height: int,
             min_depth: float) -> np.ndarray:
     """Sparse planar depth (NaN where no point) of ego-frame points seen by a camera; nearest point wins."""
-    camera_from_ego = np.linalg.inv(ego_from_camera)
-    cam = points_ego @ camera_from_ego[:3, :3].T + camera_from_ego[:3, 3]
-    z = cam[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = k[0, 0] * cam[:, 0] / z + k[0, 2]
-        v = k[1, 1] * cam[:, 1] / z + k[1, 2]
+    u, v, z = project_points(transform_points(np.linalg.inv(ego_from_camera), points_ego), k)
     return splat_depth(u, v, z, height, width, min_depth=min_depth)
 
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from curate.geometry import fov_to_focal, make_intrinsics, ray_directions
+from curate.geometry import fov_to_focal, make_intrinsics, project_points, ray_directions, transform_points
 from curate.sample import Sample
 
 NAME = "synthetic"
@@ -292,11 +292,10 @@ def _screen_window(prim: Primitive, world_to_cam: np.ndarray, k: np.ndarray, h: 
     corners = prim.corners()
     if corners is None:
         return slice(0, h), slice(0, w)
-    cam = corners @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+    cam = transform_points(world_to_cam, corners)
     if (cam[:, 2] <= 1e-3).any():
         return slice(0, h), slice(0, w)
-    u = k[0, 0] * cam[:, 0] / cam[:, 2] + k[0, 2]
-    v = k[1, 1] * cam[:, 1] / cam[:, 2] + k[1, 2]
+    u, v, _ = project_points(cam, k)
     c0, c1 = max(int(math.floor(u.min())) - 1, 0), min(int(math.ceil(u.max())) + 2, w)
     r0, r1 = max(int(math.floor(v.min())) - 1, 0), min(int(math.ceil(v.max())) + 2, h)
     return slice(r0, max(r0, r1)), slice(c0, max(c0, c1))

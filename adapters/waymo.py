@@ -35,7 +35,7 @@ import numpy as np
 
 from adapters import _io
 from curate.codecs import CodecError, decode_rgb
-from curate.geometry import make_intrinsics, splat_depth, undistort_image, undistort_pixels
+from curate.geometry import make_intrinsics, splat_depth, transform_points, undistort_image, undistort_pixels
 from curate.sample import FrameError, Sample
 
 NAME = "waymo"
@@ -98,7 +98,7 @@ def range_image_points(ranges: np.ndarray, calibration: dict) -> tuple[np.ndarra
     cos_i = np.cos(inclination)[rows]
     xyz = np.stack([cos_i * np.cos(azimuth)[cols] * r, cos_i * np.sin(azimuth)[cols] * r,
                     np.sin(inclination)[rows] * r], axis=1)
-    return xyz @ extrinsic[:3, :3].T + extrinsic[:3, 3], pixels
+    return transform_points(extrinsic, xyz), pixels
 
 
 def euler_to_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -116,8 +116,7 @@ def apply_pixel_poses(points: np.ndarray, pixels: np.ndarray, pixel_pose: np.nda
     pose = pixel_pose.reshape(-1, 6)[pixels]
     rotation = euler_to_matrix(pose[:, 0], pose[:, 1], pose[:, 2])
     world = np.einsum("nij,nj->ni", rotation, points) + pose[:, 3:6]
-    vehicle_from_world = np.linalg.inv(world_from_vehicle)
-    return world @ vehicle_from_world[:3, :3].T + vehicle_from_world[:3, 3]
+    return transform_points(np.linalg.inv(world_from_vehicle), world)
 
 
 # -------------------------------------------------------------------------------------------------- a frame

@@ -17,7 +17,7 @@ import numpy as np
 
 from curate import focal as F
 from curate.benchmarks import Benchmark
-from curate.rundir import write_json
+from curate.store import write_json
 
 INVALID_LISTED = 50
 

@@ -14,7 +14,8 @@ import os
 
 import numpy as np
 
-from curate.rundir import RunPaths, manifest_stats, write_json
+from curate.rundir import manifest_stats
+from curate.store import write_json
 from manifests.read import read_manifests
 from sharding.format import iter_thumbnails
 
@@ -68,7 +69,7 @@ def _sheet(rows_low, rows_high, score, thumbs) -> np.ndarray:
 
 def _thumbnails(run_dir: str, keys: set[str]) -> dict[str, np.ndarray]:
     found = {}
-    directory = RunPaths(run_dir).thumbs
+    directory = os.path.join(run_dir, "thumbs")
     for name in sorted(os.listdir(directory)) if os.path.isdir(directory) else []:
         if name.endswith(".tar"):
             found.update((k, rgb) for k, rgb in iter_thumbnails(os.path.join(directory, name)) if k in keys)
@@ -79,8 +80,8 @@ def write_filter_report(run_dir: str, per_end: int = 8) -> list[str]:
     """Write the filter report; returns the files written."""
     from curate.codecs import encode_rgb
 
-    paths = RunPaths(run_dir)
-    os.makedirs(paths.report, exist_ok=True)
+    report_dir = os.path.join(run_dir, "report")
+    os.makedirs(report_dir, exist_ok=True)
     stats, _ = manifest_stats(run_dir)
     table = read_manifests(run_dir, columns=["key", "source", "status", "reason", "scores"]).to_pylist()
     rows = [{**r, "scores": dict(r["scores"])} for r in table if r["status"] != "error"]
@@ -88,13 +89,13 @@ def write_filter_report(run_dir: str, per_end: int = 8) -> list[str]:
     thumbs = _thumbnails(run_dir, {r["key"] for low, high in chosen.values() for r in (*low, *high)})
     written = []
     for name, (low, high) in chosen.items():
-        path = os.path.join(paths.report, f"filter_{name}.png")
+        path = os.path.join(report_dir, f"filter_{name}.png")
         with open(path, "wb") as f:
             f.write(encode_rgb(_sheet(low, high, MAIN_SCORES[name], thumbs), "png"))
         written.append(path)
-    write_json(os.path.join(paths.report, "filters.json"), stats)
-    written.append(os.path.join(paths.report, "filters.json"))
-    page = os.path.join(paths.report, "filters.html")
+    write_json(os.path.join(report_dir, "filters.json"), stats)
+    written.append(os.path.join(report_dir, "filters.json"))
+    page = os.path.join(report_dir, "filters.html")
     with open(page, "w") as f:
         f.write(_html(stats, chosen))
     written.append(page)

@@ -1,4 +1,4 @@
-"""The run directory: its paths, atomic JSON, and the summaries (index.json, stats.json) built from it.
+"""The run directory's summaries (index.json, stats.json), built from its markers and manifests.
 
 The manifests are the source of truth for what was kept: ``stats.json`` and each shard's ``skip_keys`` in
 ``index.json`` (samples stored in a shard whose status is not ``kept``, after a later ``curate filter``) are
@@ -7,64 +7,11 @@ derived from them, so a run and a re-filtered run are summarised the same way.
 
 from __future__ import annotations
 
-import glob
-import json
-import os
 from collections import Counter, defaultdict
-from dataclasses import dataclass
-from typing import Any
 
 from curate.stats import reason_code
 from manifests.read import read_manifests
 from sharding.index import build_index
-
-
-@dataclass(frozen=True)
-class RunPaths:
-    root: str
-
-    @property
-    def manifests(self) -> str:
-        return os.path.join(self.root, "manifests")
-
-    @property
-    def shards(self) -> str:
-        return os.path.join(self.root, "shards")
-
-    @property
-    def thumbs(self) -> str:
-        return os.path.join(self.root, "thumbs")
-
-    @property
-    def done(self) -> str:
-        return os.path.join(self.root, "_done")
-
-    @property
-    def report(self) -> str:
-        return os.path.join(self.root, "report")
-
-    def marker(self, task: int) -> str:
-        return os.path.join(self.done, f"{task:05d}.json")
-
-    def manifest(self, source: str, task: int) -> str:
-        return os.path.join(self.manifests, f"{source}-{task:05d}.parquet")
-
-
-def write_json(path: str, obj: Any) -> None:
-    """Write JSON atomically (temporary name, then rename)."""
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-    os.replace(tmp, path)
-
-
-def read_json(path: str) -> Any:
-    with open(path) as f:
-        return json.load(f)
-
-
-def done_markers(run_dir: str) -> list[dict]:
-    return [read_json(p) for p in sorted(glob.glob(os.path.join(run_dir, "_done", "*.json")))]
 
 
 def manifest_stats(run_dir: str) -> tuple[dict, dict[str, list[str]]]:

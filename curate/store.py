@@ -16,6 +16,14 @@ import tempfile
 from typing import Any
 
 
+def write_json(path: str, obj: Any) -> None:
+    """Write a local JSON file whole: under a temporary name, then renamed (sorted keys, indented)."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path + ".tmp", "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+    os.replace(path + ".tmp", path)
+
+
 class Store:
     def __init__(self, url: str) -> None:
         import fsspec
@@ -38,15 +46,10 @@ class Store:
 
     def write_json(self, rel: str, obj: Any) -> None:
         """Write JSON whole: by rename on a local filesystem, as a single object upload elsewhere."""
-        data = json.dumps(obj, indent=1, sort_keys=True)
         if self.local:
-            final = self.path(rel)
-            os.makedirs(os.path.dirname(final), exist_ok=True)
-            with open(final + ".tmp", "w") as f:
-                f.write(data)
-            os.replace(final + ".tmp", final)
+            write_json(self.path(rel), obj)
         else:
-            self.fs.pipe_file(self.path(rel), data.encode())
+            self.fs.pipe_file(self.path(rel), json.dumps(obj, indent=1, sort_keys=True).encode())
 
     def glob(self, pattern: str) -> list[str]:
         """Relative paths matching a pattern under the run directory, sorted."""
