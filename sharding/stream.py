@@ -296,6 +296,11 @@ class Stream:
 
     # --------------------------------------------------------------------------------------------- reading
 
+    def read_row(self, row: int) -> dict | None:
+        """The decoded (and augmented, if set) sample at one catalogue row, outside the mixing order: for
+        evaluation, which visits every sample once. None if its shard cannot be read (see ``errors``)."""
+        return self._sample(row, row)
+
     def describe(self, row: int, position: int) -> dict:
         cat = self.catalogue
         return {"key": cat.key[row], "run": cat.runs[cat.run[row]], "source": cat.source[row],

@@ -1,0 +1,164 @@
+"""Trainer configuration: built-in defaults < a TOML file < each ``--set key=value`` (dotted keys).
+
+An unknown key, a value of the wrong type or a bad choice fails at once, naming the key and what is allowed.
+``--set`` values are read as TOML (``max_steps=200``, ``model.tokens=[400,600]``, ``data.runs="a"``); a bare
+word is a string, and for a list-valued key ``a,b`` is the list ``["a", "b"]``.
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+
+LABEL_TERMS = ("global", "patch4", "patch16", "patch64", "normal", "edge", "mask")
+
+DEFAULTS: dict = {
+    "stage": 1,
+    "seed": 0,
+    "max_steps": 55000,
+    "max_minutes": 0.0,           # stop (and checkpoint) after this much training time; 0 = no limit
+    "log_every": 50,
+    "ckpt_every": 5000,
+    "init_from": "",              # Stage 2: the Stage-1 checkpoint whose model weights start this run
+    "device": "auto",             # auto | cpu | cuda
+    "precision": "auto",          # auto (bf16 autocast on CUDA, fp32 on CPU) | bf16 | fp32
+    "data": {
+        "runs": [],               # curate run directories or URLs
+        "weights": [],            # mixing weights per group of `by` (empty: natural shares)
+        "by": "run",              # run | source | focal (focal uses each run's weights.parquet)
+        "batch_size": 8,
+        "workers": 4,
+        "width": 512,
+        "height": 384,
+        "fov_scale": [0.6, 1.0],
+        "aspect_jitter": [0.9, 1.1],
+        "colour": 0.2,
+        "blur_prob": 0.1,
+        "jpeg_prob": 0.1,
+    },
+    "model": {
+        "size": "large",          # tiny | small | base | large (ViT-Ti/S/B/L, patch 14)
+        "decoder": "",            # decoder widths by size name; empty = as the encoder
+        "pretrained": "",         # a local timm / DINOv2 state dict (.pth), loaded by parameter name
+        "tokens": [1200, 2500],   # token budget drawn per step in this range (shared by all ranks)
+        "eval_tokens": 2500,
+        "delta_max": 0.1,         # bound on each tangent offset of the ray correction
+    },
+    "optim": {
+        "lr_encoder": 1e-5,
+        "lr_decoder": 1e-4,
+        "halve_every": 20000,     # both learning rates halve every this many steps
+        "weight_decay": 0.01,
+        "grad_clip": 1.0,
+    },
+    "loss": {
+        "global_align_resolution": 48,
+        "local_align_resolutions": [24, 12, 6],
+        "local_patches": [16, 256, 4096],
+        "local_min_points": 32,
+        "trunc": 1.0,
+        "align_anchors": 64,      # anchors tried per alignment (two rounds, see train.align); 0 = all (exact)
+        "gamma_metric": 1.0,
+        "gamma_scalefield": 0.2,
+        "gamma_ray": 0.1,
+        "gamma_delta": 0.05,
+        # λ per label type (supplement, Stage-I table); missing terms are 0.
+        "synthetic": {"global": 1.0, "patch4": 1.0, "patch16": 1.0, "patch64": 1.0, "normal": 0.1, "edge": 1.0,
+                      "mask": 0.1},
+        "sfm": {"global": 1.0, "patch4": 1.0, "patch16": 1.0, "patch64": 0.0, "normal": 0.1, "edge": 1.0,
+                "mask": 0.1},
+        "lidar": {"global": 1.0, "patch4": 1.0, "patch16": 0.0, "patch64": 0.0, "normal": 0.0, "edge": 0.0,
+                  "mask": 0.0},
+    },
+}
+
+CHOICES = {"stage": (1, 2), "device": ("auto", "cpu", "cuda"), "precision": ("auto", "bf16", "fp32"),
+           "data.by": ("run", "source", "focal"), "model.size": ("tiny", "small", "base", "large"),
+           "model.decoder": ("", "tiny", "small", "base", "large")}
+
+
+class ConfigError(ValueError):
+    pass
+
+
+def _flatten(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(_flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+def _check_type(key: str, value, default):
+    if isinstance(default, bool) or isinstance(value, bool):
+        ok = isinstance(value, bool) and isinstance(default, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, int | float)
+        value = float(value) if ok else value
+    elif isinstance(default, int):
+        ok = isinstance(value, int)
+    elif isinstance(default, list):
+        ok = isinstance(value, list)
+    else:
+        ok = isinstance(value, type(default))
+    if not ok:
+        raise ConfigError(f"{key}={value!r}: expected {type(default).__name__} (default {default!r})")
+    if key in CHOICES and value not in CHOICES[key]:
+        raise ConfigError(f"{key}={value!r}: choose one of {', '.join(map(repr, CHOICES[key]))}")
+    return value
+
+
+def _set(tree: dict, key: str, value) -> None:
+    known = _flatten(DEFAULTS)
+    if key not in known:
+        raise ConfigError(f"unknown key {key!r}; allowed: {', '.join(sorted(known))}")
+    node = tree
+    *parents, leaf = key.split(".")
+    for part in parents:
+        node = node[part]
+    node[leaf] = _check_type(key, value, known[key])
+
+
+def parse_value(key: str, text: str):
+    """A ``--set`` value: TOML if it parses, else a comma list for list keys, else the string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        default = _flatten(DEFAULTS).get(key)
+        if isinstance(default, list):
+            return [part for part in text.split(",") if part]
+        return text
+
+
+def load(path: str | None = None, sets: list[str] = ()) -> dict:
+    """The resolved configuration (a plain nested dict)."""
+    cfg = copy.deepcopy(DEFAULTS)
+    if path:
+        with open(path, "rb") as f:
+            for key, value in _flatten(tomllib.load(f)).items():
+                _set(cfg, key, value)
+    for item in sets:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected key=value")
+        key, text = item.split("=", 1)
+        _set(cfg, key.strip(), parse_value(key.strip(), text.strip()))
+    check(cfg)
+    return cfg
+
+
+def check(cfg: dict) -> None:
+    loss = cfg["loss"]
+    if not (len(loss["local_align_resolutions"]) == len(loss["local_patches"]) == 3):
+        raise ConfigError("loss.local_align_resolutions and loss.local_patches need 3 entries (levels 4, 16, 64)")
+    tokens = cfg["model"]["tokens"]
+    if len(tokens) != 2 or not 0 < tokens[0] <= tokens[1]:
+        raise ConfigError(f"model.tokens={tokens!r}: expected [low, high] with 0 < low ≤ high")
+    if cfg["stage"] == 2 and not cfg["init_from"]:
+        raise ConfigError("stage=2 needs init_from (a Stage-1 checkpoint) to start from")
+
+
+def flatten(cfg: dict) -> dict:
+    return _flatten(cfg)

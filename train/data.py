@@ -1,0 +1,45 @@
+"""Shards → training batches: the weighted `sharding` stream with exact-K augmentation, and GT point maps.
+
+Batches are `sharding.torch_stream.collate`'s: rgb uint8 B×3×H×W, depth B×H×W (planar z, NaN unknown, +inf
+sky), intrinsics B×3×3 in pixels, metric and label_type per sample. `to_device` adds the GT ``points``
+(B×H×W×3, camera frame, non-finite where depth is), ``valid`` (finite depth) and ``sky`` (+inf).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.utils.data import DataLoader
+
+from sharding.augment import Augment
+from sharding.stream import Stream
+from sharding.torch_stream import TorchStream
+from train.ops import depth_to_points
+
+
+def make_stream(cfg: dict, rank: int = 0, world: int = 1, augment: bool = True, batch_size: int | None = None,
+                runs: list[str] | None = None) -> TorchStream:
+    data = cfg["data"]
+    aug = None
+    if augment:
+        aug = Augment(out_width=data["width"], out_height=data["height"], fov_scale=tuple(data["fov_scale"]),
+                      aspect_jitter=tuple(data["aspect_jitter"]), colour=data["colour"], blur_prob=data["blur_prob"],
+                      jpeg_prob=data["jpeg_prob"])
+    stream = Stream(runs or data["runs"], by=data["by"], weights=data["weights"] or None, seed=cfg["seed"],
+                    batch_size=batch_size or data["batch_size"], rank=rank, world=world, augment=aug)
+    return TorchStream(stream)
+
+
+def make_loader(dataset: TorchStream, workers: int, pin_memory: bool) -> DataLoader:
+    return DataLoader(dataset, batch_size=None, num_workers=workers, pin_memory=pin_memory,
+                      prefetch_factor=4 if workers else None, persistent_workers=False)
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    out = dict(batch)
+    for key in ("rgb", "depth", "intrinsics", "metric"):
+        out[key] = batch[key].to(device, non_blocking=True)
+    depth = out["depth"].float()
+    out["valid"] = torch.isfinite(depth)
+    out["sky"] = torch.isposinf(depth)
+    out["points"] = depth_to_points(torch.where(out["valid"], depth, torch.nan), out["intrinsics"].float())
+    return out

@@ -1,0 +1,265 @@
+"""The training loop, top to bottom: config → (DDP) → stream → model → optimiser → steps → checkpoints.
+
+    python -m train --config train/configs/stage1.toml --out DIR [--set key=value …]
+    torchrun --nproc_per_node 8 -m train --config … --out DIR          # multi-GPU (DDP)
+
+Writes ``DIR/ckpt-STEP.pt`` (step 0 too, then every ``ckpt_every``) and ``DIR/last.pt``, plus ``DIR/log.jsonl``.
+Running the same command again resumes from ``DIR/last.pt`` exactly: model, optimiser, step and the stream's
+next batch are restored, and every random draw is a function of (seed, step, rank), so a resumed run takes the
+same steps an uninterrupted one would. Checkpoints hold tensors and plain data only
+(``torch.load(weights_only=True)``). Stage 2 starts from a Stage-1 checkpoint's weights (``init_from``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from sharding.stream import StreamError
+from train import config as config_module
+from train.data import make_loader, make_stream, to_device
+from train.losses import metric_losses, relative_losses, total_loss
+from train.model import GeometryModel
+
+# Keys that may differ when a run is resumed (how long and how it reports, not what it computes).
+RESUMABLE_CHANGES = {"max_steps", "max_minutes", "log_every", "ckpt_every", "data.workers"}
+
+
+# ---------------------------------------------------------------------------------------------- setup
+
+
+def setup_distributed(cfg: dict) -> tuple[int, int, torch.device]:
+    """(rank, world, device); under torchrun (WORLD_SIZE > 1) joins the process group (NCCL on CUDA, else gloo)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    use_cuda = cfg["device"] == "cuda" or (cfg["device"] == "auto" and torch.cuda.is_available())
+    if use_cuda:
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        torch.cuda.set_device(local)
+        device = torch.device("cuda", local)
+    else:
+        device = torch.device("cpu")
+    if world > 1:
+        dist.init_process_group("nccl" if use_cuda else "gloo")
+    return rank, world, device
+
+
+def build_model(cfg: dict) -> GeometryModel:
+    model = GeometryModel(cfg["model"]["size"], cfg["model"]["delta_max"], cfg["model"]["decoder"])
+    if cfg["model"]["pretrained"]:
+        report = model.encoder.load_pretrained(cfg["model"]["pretrained"])
+        print(f"encoder: {len(report['loaded'])} tensors loaded from {cfg['model']['pretrained']}; "
+              f"missing {report['missing'][:8]}; unexpected {report['unexpected'][:8]}", file=sys.stderr)
+    return model
+
+
+def build_optimizer(model: GeometryModel, cfg: dict) -> torch.optim.AdamW:
+    """AdamW with two groups: the encoder at ``lr_encoder`` and everything else at ``lr_decoder``. In Stage 1 the
+    scale and ray heads are frozen (no loss reaches them)."""
+    if cfg["stage"] == 1:
+        for p in model.stage2_parameters():
+            p.requires_grad_(False)
+    optim = cfg["optim"]
+    groups = [{"params": [p for p in model.encoder_parameters() if p.requires_grad], "lr": optim["lr_encoder"],
+               "base_lr": optim["lr_encoder"], "name": "encoder"},
+              {"params": [p for p in model.decoder_parameters() if p.requires_grad], "lr": optim["lr_decoder"],
+               "base_lr": optim["lr_decoder"], "name": "decoder"}]
+    return torch.optim.AdamW(groups, weight_decay=optim["weight_decay"])
+
+
+def learning_rate_factor(step: int, halve_every: int) -> float:
+    """The paper's schedule: both learning rates halve every ``halve_every`` steps."""
+    return 0.5 ** (step // halve_every) if halve_every > 0 else 1.0
+
+
+def tokens_for_step(cfg: dict, step: int) -> int:
+    low, high = cfg["model"]["tokens"]
+    return int(np.random.default_rng([cfg["seed"], step, 11]).integers(low, high + 1))
+
+
+def autocast(cfg: dict, device: torch.device):
+    precision = cfg["precision"]
+    if precision == "bf16" or (precision == "auto" and device.type == "cuda"):
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+# ------------------------------------------------------------------------------------------ checkpoints
+
+
+def save_checkpoint(path: str, model, optimizer, step: int, stream_state: dict, cfg: dict) -> None:
+    state = {"model": _unwrap(model).state_dict(), "optimizer": optimizer.state_dict(), "step": step,
+             "stream": stream_state, "config": cfg, "stage": cfg["stage"]}
+    tmp = path + ".tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def _unwrap(model):
+    return model.module if hasattr(model, "module") else model
+
+
+def _resume_differences(saved: dict, cfg: dict) -> list[str]:
+    a, b = config_module.flatten(saved), config_module.flatten(cfg)
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in RESUMABLE_CHANGES)
+
+
+# ------------------------------------------------------------------------------------------------ steps
+
+
+def compute_loss(model, batch: dict, cfg: dict, step: int, rank: int, num_tokens: int):
+    device = batch["rgb"].device
+    out = model(batch["rgb"], num_tokens)
+    generator = torch.Generator(device=device)
+    generator.manual_seed(int(np.random.default_rng([cfg["seed"], step, rank, 13]).integers(2**62)))
+    weights = {t: cfg["loss"][t] for t in ("synthetic", "sfm", "lidar")}
+    terms = relative_losses(out, batch, weights, cfg["loss"], generator)
+    gammas = None
+    if cfg["stage"] == 2:
+        terms.update(metric_losses(out, batch))
+        gammas = {t: cfg["loss"][f"gamma_{t}"] for t in ("metric", "scalefield", "ray", "delta")}
+    loss, logged = total_loss(terms, gammas)
+    if cfg["stage"] == 2:  # keep every head in the graph, so DDP sees all gradients even without metric samples
+        loss = loss + 0.0 * (out["scale"].sum() + out["delta"].sum())
+    return loss, logged
+
+
+def train(cfg: dict, out_dir: str) -> dict:
+    rank, world, device = setup_distributed(cfg)
+    torch.manual_seed(cfg["seed"])
+    os.makedirs(out_dir, exist_ok=True)
+    last = os.path.join(out_dir, "last.pt")
+    resumed = load_checkpoint(last) if os.path.exists(last) else None
+    if resumed is not None:
+        changed = _resume_differences(resumed["config"], cfg)
+        if changed:
+            raise config_module.ConfigError(f"{last} was trained with another config ({', '.join(changed)}); "
+                                            f"use a new --out or the same config")
+
+    model = build_model(cfg)
+    if cfg["init_from"] and resumed is None:
+        start = load_checkpoint(cfg["init_from"])
+        model.load_state_dict(start["model"])
+        print(f"model weights from {cfg['init_from']} (stage {start['stage']}, step {start['step']})",
+              file=sys.stderr)
+    model.to(device)
+    optimizer = build_optimizer(model, cfg)
+    dataset = make_stream(cfg, rank, world)
+    step = 0
+    if resumed is not None:
+        model.load_state_dict(resumed["model"])
+        optimizer.load_state_dict(resumed["optimizer"])
+        step = resumed["step"]
+        dataset.load_state_dict(resumed["stream"])
+        print(f"resuming {last} at step {step}", file=sys.stderr)
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.index is not
+                                                          None else None)
+    is_main = rank == 0
+    if is_main and step == 0:
+        save_checkpoint(os.path.join(out_dir, "ckpt-0.pt"), model, optimizer, 0, dataset.state_dict(), cfg)
+
+    log = open(os.path.join(out_dir, "log.jsonl"), "a") if is_main else None
+    stats = {"steps": 0, "samples": 0, "wait": 0.0, "time": 0.0}
+    began = time.perf_counter()
+    stream_state = dataset.state_dict()
+    first_step = step
+    model.train()
+    while step < cfg["max_steps"]:
+        iterator = iter(make_loader(dataset, cfg["data"]["workers"], device.type == "cuda"))
+        tick = time.perf_counter()
+        for batch in iterator:
+            fetched = time.perf_counter()
+            batch = to_device(batch, device)
+            factor = learning_rate_factor(step, cfg["optim"]["halve_every"])
+            for group in optimizer.param_groups:
+                group["lr"] = group["base_lr"] * factor
+            with autocast(cfg, device):
+                loss, logged = compute_loss(model, batch, cfg, step, rank, tokens_for_step(cfg, step))
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg["optim"]["grad_clip"])
+            if torch.isfinite(norm):
+                optimizer.step()
+            step += 1
+            stream_state = dataset.state_after(batch["batch_index"])
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            done = time.perf_counter()
+            if step > first_step + 1:  # the first step (start-up, allocator warm-up) is not timed
+                stats["steps"] += 1
+                stats["samples"] += len(batch["key"]) * world
+                stats["wait"] += fetched - tick
+                stats["time"] += done - tick
+            tick = done
+            if is_main and (step % cfg["log_every"] == 0 or step == cfg["max_steps"]):
+                record = {"step": step, "loss": float(loss.detach()), **logged, "lr_decoder": factor *
+                          cfg["optim"]["lr_decoder"], "grad_norm": float(norm), **_rates(stats)}
+                log.write(json.dumps(record) + "\n")
+                log.flush()
+                print(" ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in record.items()),
+                      file=sys.stderr)
+            out_of_time = cfg["max_minutes"] > 0 and time.perf_counter() - began > 60 * cfg["max_minutes"]
+            if is_main and (step % cfg["ckpt_every"] == 0 or step == cfg["max_steps"] or out_of_time):
+                path = os.path.join(out_dir, f"ckpt-{step}.pt")
+                save_checkpoint(path, model, optimizer, step, stream_state, cfg)
+                save_checkpoint(last, model, optimizer, step, stream_state, cfg)
+            if step >= cfg["max_steps"] or out_of_time:
+                break
+        else:  # the epoch ran out: the next one reshuffles
+            dataset.stream.set_epoch(dataset.stream.epoch + 1)
+            stream_state = dataset.state_dict()
+            continue
+        break
+    if is_main:
+        save_checkpoint(last, model, optimizer, step, stream_state, cfg)
+        log.close()
+    summary = {"step": step, **_rates(stats)}
+    if device.type == "cuda":
+        summary["peak_memory_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
+    if world > 1:
+        dist.destroy_process_group()
+    return summary
+
+
+def _rates(stats: dict) -> dict:
+    t = max(stats["time"], 1e-9)
+    return {"steps_per_s": stats["steps"] / t, "samples_per_s": stats["samples"] / t,
+            "loader_share": stats["wait"] / t}
+
+
+# ---------------------------------------------------------------------------------------------- command
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m train", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", help="a TOML file (train/configs/stage1.toml, stage2.toml)")
+    parser.add_argument("--out", required=True, help="output directory: checkpoints, log.jsonl")
+    parser.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config key (repeatable), e.g. --set data.runs=RUN1,RUN2")
+    args = parser.parse_args(argv)
+    try:
+        cfg = config_module.load(args.config, args.sets)
+        if not cfg["data"]["runs"]:
+            raise config_module.ConfigError("data.runs is empty: --set data.runs=RUN[,RUN…]")
+        summary = train(cfg, args.out)
+    except (config_module.ConfigError, StreamError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps({k: (round(v, 4) if isinstance(v, float) and math.isfinite(v) else v)
+                          for k, v in summary.items()}))
+    return 0
