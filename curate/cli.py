@@ -292,6 +292,59 @@ def export(run_dir, fmt, out) -> None:
 
 
 @main.command(cls=ListingCommand)
+@click.option("--plan", "plan", default=None, type=click.Path(dir_okay=False),
+              help="render_plan.json from `curate focal` (RUN/report/render_plan.json).")
+@click.option("--scenes", default="room,street,table", show_default=True,
+              help="Procedural scenes (room, street, table, wall) and/or .blend files, comma-separated.")
+@click.option("--out", "out", default=None, type=click.Path(file_okay=False),
+              help="Folder to write (read back with `curate run --source folder --root OUT/diverse`).")
+@click.option("--samples", type=int, default=64, show_default=True, help="Cycles samples per pixel.")
+@click.option("--size", default="1024x768", show_default=True, help="Image W×H, 4:3.")
+@click.option("--variant", default="diverse", show_default=True,
+              help="diverse (focals spread over each band) | single (one focal, same poses) | both.")
+@click.option("--single-focal", type=float, default=None, help="fx / width of the single variant (default: the "
+              "median of the diverse focals).")
+@click.option("--limit", type=int, default=None, help="At most N views per variant (the plan's counts scaled down).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Focal jitter and Cycles seed.")
+@click.option("--threads", type=int, default=min(4, os.cpu_count() or 1), show_default=True,
+              help="Cycles CPU threads (fixed, for reproducible timing).")
+@click.option("--device", default="auto", show_default=True, help="auto (GPU when Cycles finds one) | cpu | gpu.")
+@click.option("--denoise/--no-denoise", default=True, show_default=True, help="OpenImageDenoise on the RGB.")
+@click.option("--setup", is_flag=True, help="Make the Blender venv ($CURATE_BLENDER_VENV, default "
+              "~/.cache/curate/blender-venv) if it is missing, then render if --plan is given.")
+@click.option("--python", "python", default="python3.11", show_default=True, help="Interpreter for --setup.")
+@click.option("--force", is_flag=True, help="Render into an --out that holds an earlier render.")
+def render(plan, scenes, out, samples, size, variant, single_focal, limit, seed, threads, device, denoise, setup,
+           python, force) -> None:
+    """Render the focal bands of a render plan with Blender (Cycles) into the folder format."""
+    from curate.render import RenderError, setup_env
+    from curate.render import render as render_views
+
+    try:
+        if setup:
+            click.echo(f"Blender {setup_env(python=python, log=click.echo)} ready")
+            if plan is None:
+                return
+        if plan is None or out is None:
+            raise RenderError("--plan and --out are required (or --setup alone to make the Blender venv)")
+        try:
+            w, h = (int(v) for v in size.lower().replace("×", "x").split("x"))
+        except ValueError:
+            raise RenderError(f"--size {size!r}: expected WIDTHxHEIGHT, e.g. 1024x768") from None
+        report = render_views(plan, scenes, out, samples=samples, width=w, height=h, variant=variant,
+                              single_focal=single_focal, limit=limit, seed=seed, threads=threads, device=device,
+                              denoise=denoise, force=force, log=click.echo)
+    except RenderError as exc:
+        raise click.UsageError(str(exc)) from None
+    per_view = report["seconds_per_view"]
+    click.echo(f"{report['rendered']} views rendered, {report['skipped']} skipped "
+               f"({', '.join(f'{k} {v}' for k, v in report['skipped_reasons'].items()) or 'none'}); "
+               f"{per_view or 0:.2f} s per view; report: {out}/render_report.json")
+    for name in ("diverse", "single") if variant == "both" else (variant,):
+        click.echo(f"ingest: curate run --source folder --root {out}/{name} --out RUN --set folder.name=render")
+
+
+@main.command(cls=ListingCommand)
 @click.argument("run_dir")
 @click.option("--quick", is_flag=True, help="Sizes and hashes only (no decoding).")
 def verify(run_dir, quick) -> None:
