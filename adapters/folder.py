@@ -11,7 +11,8 @@ Each sample folder holds ``image.jpg`` or ``image.png`` (8-bit RGB), one depth f
 MoGe's convention: pixel (i, j) is at ((j + 0.5)/W, (i + 0.5)/H), so cx = cx_n·W − 0.5); ``depth_unit``
 (metres per stored unit); ``label_type`` (synthetic | sfm | lidar) and ``metric`` (bool), unless given for the
 whole source with ``--set folder.label_type=…`` / ``folder.metric=…``; optional ``cam_to_world`` (4×4, OpenCV
-axes), ``gravity`` (unit "down" in camera axes), ``domain``, ``scene``. A folder without ``meta.json`` is not
+axes), ``gravity`` (unit "down" in camera axes), ``domain``, ``scene``, ``lineage`` (an object, kept in the
+sample's lineage). A folder without ``meta.json`` is not
 a sample.
 
 **MoGe's training instances** (``ROOT/.index.txt`` listing instance folders, each with ``image.jpg``, a log
@@ -142,6 +143,14 @@ def _fact(meta: dict, options: dict, name: str):
     return value
 
 
+def _lineage(meta: dict) -> dict:
+    """The producer's own lineage (``meta.json``'s ``lineage`` dict: a renderer's settings, an export's paths)."""
+    lineage = meta.get("lineage")
+    if lineage is not None and not isinstance(lineage, dict):
+        raise MetaError(f"lineage must be an object, got {type(lineage).__name__}")
+    return dict(lineage or {})
+
+
 def _sample(root: str, rel: str, key: str, moge: bool, options: dict) -> Sample:
     meta_path = f"{rel}/meta.json" if rel else "meta.json"
     meta = json.loads(_io.read_bytes(root, meta_path))
@@ -159,5 +168,5 @@ def _sample(root: str, rel: str, key: str, moge: bool, options: dict) -> Sample:
         metric=bool(_fact(meta, options, "metric")), source=options["name"],
         scene=str(meta.get("scene") or posixpath.dirname(rel) or options["name"]), domain=domain,
         cam_to_world=pose, gravity=gravity,
-        lineage={"folder": rel, "image": image_path, "adapter": f"{NAME} v{VERSION}"},
+        lineage={**_lineage(meta), "folder": rel, "image": image_path, "adapter": f"{NAME} v{VERSION}"},
     )

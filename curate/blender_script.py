@@ -30,6 +30,7 @@ CLEARANCE = 0.15  # metres: nearest surface allowed around the camera
 SKY_Z = 1e9  # Z pass values at or above this are "no hit" (Cycles writes 1e10 for the background)
 GRID = (24, 18)  # view rays cast per pose to measure the empty-space (sky) share
 CLIP = (0.02, 2000.0)
+FILTER_WIDTH = 1.0  # pixels (Cycles' default 1.5 softens edges that depth-edge filters then read as defocus)
 
 WALL_DISTANCE = 5.0  # the calibration wall's front face is the plane y = WALL_DISTANCE
 
@@ -271,13 +272,15 @@ def check_pose(bpy, cam, max_sky: float) -> tuple[str | None, float]:
 
 
 def configure(bpy, job: dict) -> None:
-    """Cycles, fixed seed and threads, the job's size, Z pass, multilayer 32-bit EXR, Standard view transform."""
+    """Cycles, fixed seed and threads, the job's size, a 1 px pixel filter, Z pass, multilayer 32-bit EXR,
+    Standard view transform (the driver applies the plain sRGB curve to the linear EXR)."""
     sc = bpy.context.scene
     sc.render.engine = "CYCLES"
     sc.cycles.device = _device(bpy, job["device"])
     sc.cycles.samples = int(job["samples"])
     sc.cycles.seed = int(job["seed"])
     sc.cycles.use_animated_seed = False
+    sc.cycles.filter_width = FILTER_WIDTH
     sc.cycles.use_denoising = bool(job["denoise"])
     if job["denoise"]:
         sc.cycles.denoiser = "OPENIMAGEDENOISE"
