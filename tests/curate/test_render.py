@@ -269,3 +269,48 @@ def test_the_rendered_fill_closes_the_gap_that_curate_focal_found(blender, tmp_p
     coverage = {r["benchmark"]: r["share_within"] for r in before_json["coverage"]}
     for row in after_json["coverage"]:
         assert row["share_within"] > 3 * coverage[row["benchmark"]]
+
+
+MAKE_BLEND = """
+import importlib.util, math, sys, bpy
+spec = importlib.util.spec_from_file_location("blender_script", sys.argv[-2])
+script = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(script)
+script.build_procedural(bpy, "wall")
+sc = bpy.context.scene
+sc.unit_settings.scale_length = 2.0  # one Blender unit is 2 m: the wall's face is 10 m away
+cam = bpy.data.objects.new("shot", bpy.data.cameras.new("shot"))
+sc.collection.objects.link(cam)
+sc.camera = cam
+cam.rotation_euler = (math.pi / 2, 0, 0)  # looking along +y
+sc.frame_start, sc.frame_end = 1, 9
+for frame, x in ((1, -1.0), (9, 1.0)):
+    cam.location = (x, 0, 0)
+    cam.keyframe_insert("location", frame=frame)
+bpy.ops.wm.save_as_mainfile(filepath=sys.argv[-1])
+xs = []
+for frame in (2, 5, 8):  # the frames nearest to t = 1/6, 1/2, 5/6 of 1 … 9
+    sc.frame_set(frame)
+    xs.append(cam.matrix_world.translation.x)
+print("XS", *xs)
+"""
+
+
+def test_a_user_blend_renders_along_its_camera_animation_in_its_units(blender, tmp_path):
+    import subprocess
+
+    blend = tmp_path / "my_set.blend"
+    made = subprocess.run([R.env_python(), "-I", "-c", MAKE_BLEND, R.SCRIPT, str(blend)], check=True,
+                          capture_output=True, text=True)
+    expected = [2.0 * float(x) for x in next(ln for ln in made.stdout.splitlines() if ln.startswith("XS")).split()[1:]]
+    report = R.render(write_plan(tmp_path / "plan.json", [((0.5, 0.6), 3)]), str(blend), str(tmp_path / "out"),
+                      **SMALL)
+    assert report["rendered"] == 3, report["views"]
+    xs = []
+    for entry in report["views"]:
+        meta, depth, k, pose = read_view(tmp_path / "out" / entry["folder"])
+        assert entry["scene"] == meta["scene"] == "my_set" and meta["domain"] == "in-the-wild"
+        assert np.abs(depth - 2.0 * B.WALL_DISTANCE).max() < 1e-3  # metres, not Blender units
+        assert np.allclose(pose[:3, 2], [0, 1, 0], atol=1e-6)  # OpenCV z forward = the file camera's view
+        xs.append(pose[0, 3])
+    assert np.allclose(sorted(xs), sorted(expected), atol=1e-5) and expected[0] < -1  # in metres
