@@ -212,11 +212,12 @@ def build_procedural(bpy, name: str) -> None:
 def blend_trajectories(bpy) -> dict:
     """A user .blend: its scene camera's animation (frame_start … frame_end) if it has one, else an orbit of the
     meshes' bounding box (centre at 60 % of its height, radius 1.5 × its largest half-extent)."""
+    from mathutils import Vector
+
     sc = bpy.context.scene
     if sc.camera is not None:
         return {"camera": ("frames", sc.frame_start, sc.frame_end, sc.camera.name)}
-    corners = [obj.matrix_world @ __import__("mathutils").Vector(c) for obj in sc.objects if obj.type == "MESH"
-               for c in obj.bound_box]
+    corners = [obj.matrix_world @ Vector(c) for obj in sc.objects if obj.type == "MESH" for c in obj.bound_box]
     if not corners:
         raise ValueError("the .blend has no camera and no mesh")
     lo = [min(c[i] for c in corners) for i in range(3)]
@@ -243,8 +244,8 @@ def set_pose(bpy, cam, trajectory, t: float) -> None:
     cam.matrix_world = _look_matrix(*pose_on(trajectory, t))
 
 
-def check_pose(bpy, cam, max_sky: float) -> tuple[str | None, float]:
-    """(reason or None, sky fraction). Reasons: camera_inside_geometry, too_close_to_surface, too_much_sky."""
+def check_pose(bpy, cam, max_sky: float) -> tuple[str | None, float | None]:
+    """(reason or None, sky fraction or None). Reasons: camera_inside_geometry, too_close_to_surface, too_much_sky."""
     from mathutils import Vector
 
     sc = bpy.context.scene
@@ -254,9 +255,9 @@ def check_pose(bpy, cam, max_sky: float) -> tuple[str | None, float]:
         direction = Vector(axis)
         hit, location, normal, *_ = sc.ray_cast(depsgraph, origin, direction)
         if hit and normal.dot(direction) > 0:
-            return "camera_inside_geometry", math.nan
+            return "camera_inside_geometry", None
         if hit and (location - origin).length < CLEARANCE:
-            return "too_close_to_surface", math.nan
+            return "too_close_to_surface", None
     rotation = cam.matrix_world.to_3x3()
     frame = cam.data.view_frame(scene=sc)  # the 4 corners of the image plane at z = −1 (camera axes)
     xs, ys = [c.x for c in frame], [c.y for c in frame]

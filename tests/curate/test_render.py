@@ -92,6 +92,20 @@ def test_conventions_intrinsics_pose_and_colour():
     assert R.linear_to_srgb8(np.array([0.0, 0.0031308, 0.2159, 1.0, 7.0])).tolist() == [0, 10, 128, 255, 255]
 
 
+def test_the_blender_venv_needs_python_3_11_and_says_how_to_make_it(tmp_path, monkeypatch):
+    monkeypatch.setenv(R.ENV_VAR, str(tmp_path / "venv"))
+    with pytest.raises(R.RenderError, match=f"no Blender venv at {tmp_path}/venv .*curate render --setup"):
+        R.check_env()
+    fake = tmp_path / "python3.12"
+    fake.write_text("#!/bin/sh\necho 3.12\n")
+    fake.chmod(0o755)
+    with pytest.raises(R.RenderError, match="is Python 3.12: bpy 5.0 wheels exist only for Python 3.11"):
+        R.setup_env(python=str(fake))
+    with pytest.raises(R.RenderError, match="is Python not found"):
+        R.setup_env(python=str(tmp_path / "no-such-python"))
+    assert not (tmp_path / "venv").exists()
+
+
 # --------------------------------------------------------------------------------------------- Blender
 
 
@@ -264,9 +278,16 @@ def test_the_rendered_fill_closes_the_gap_that_curate_focal_found(blender, tmp_p
         before_json["bin_edges"][i] * before_json["bin_edges"][i + 1]) <= 0.72]
     target = sum(before_json["target"]["distribution"][i] for i in gap)
     share_after = sum(after_json["histogram"][i] for i in gap)
-    assert sum(before_json["histogram"][i] for i in gap) == 0 and share_after >= 0.9 * target, (share_after, target)
-    assert after_json["render_plan"] == []
     coverage = {r["benchmark"]: r["share_within"] for r in before_json["coverage"]}
+    share_before = sum(before_json["histogram"][i] for i in gap)
+    band = f"{before_json['bin_edges'][gap[0]]:.3f}–{before_json['bin_edges'][gap[-1] + 1]:.3f}"
+    planned = (sum(b["count"] for b in bands), sum(b["count"] for b in after_json["render_plan"]))
+    within = ", ".join(f"{r['benchmark']} {coverage[r['benchmark']]:.3f} → {r['share_within']:.3f}"
+                       for r in after_json["coverage"])
+    print(f"\ngap fx/W {band}: share {share_before:.3f} → {share_after:.3f} (target {target:.3f}); "
+          f"plan {planned[0]} → {planned[1]} views; within ±10 %: {within}")
+    assert share_before == 0 and share_after >= 0.9 * target, (share_after, target)
+    assert after_json["render_plan"] == []
     for row in after_json["coverage"]:
         assert row["share_within"] > 3 * coverage[row["benchmark"]]
 
