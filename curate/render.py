@@ -44,6 +44,7 @@ BAND_KEYS = ("fx_norm_range", "count")
 BLEND_MAX_SKY = 0.5
 SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "blender_script.py")
 CV_FROM_BLENDER = np.diag([1.0, -1.0, -1.0, 1.0])
+OWNED = ("_work", "diverse", "single")  # what a render writes under --out, besides render_report.json
 
 
 class RenderError(ValueError):
@@ -269,6 +270,44 @@ def render(plan: str, scenes: str, out: str, *, samples: int = 64, width: int = 
            threads: int = 2, device: str = "auto", denoise: bool = True, venv: str | None = None,
            force: bool = False, log=print) -> dict:
     """Render the plan's views into ``out``; returns (and writes as ``out/render_report.json``) the report."""
+    _check_settings(width, height, device, samples, threads, limit, single_focal)
+    bands = load_plan(plan)
+    scene_list = parse_scenes(scenes)
+    _check_out(out, force)
+    blender = check_env(venv)
+    counts = scale_counts([int(b["count"]) for b in bands], limit)
+    views = plan_views(diverse_focals(bands, counts, seed), scene_list, variant, single_focal)
+    job = make_job(views, scene_list, width=width, height=height, samples=samples, seed=seed, threads=threads,
+                   device=device, denoise=denoise)
+    for name in OWNED:  # what an earlier render here wrote (--force)
+        shutil.rmtree(os.path.join(out, name), ignore_errors=True)
+    work = os.path.join(out, "_work")
+    write_json(os.path.join(work, "job.json"), job)
+    log(f"rendering {len(views)} views ({variant}) of {len(scene_list)} scenes at {width}×{height}, {samples} spp")
+    started = time.perf_counter()
+    rc = run_blender(os.path.join(work, "job.json"), len(views), venv, log) if views else 0
+    report = _convert_all(views, scene_list, job, work, out, blender, rc)
+    report.update(plan=os.path.abspath(plan), variant=variant, width=width, height=height, samples=samples,
+                  threads=threads, seed=seed, device=device, denoise=denoise, blender=blender, limit=limit,
+                  planned=sum(int(b["count"]) for b in bands), seconds=time.perf_counter() - started)
+    write_json(os.path.join(out, "render_report.json"), report)
+    return report
+
+
+def _check_out(out: str, force: bool) -> None:
+    """An earlier render in ``out`` is replaced only with --force; folders it would own but no report lists (a
+    render that crashed, or someone else's) are never deleted."""
+    if os.path.exists(os.path.join(out, "render_report.json")):
+        if not force:
+            raise RenderError(f"{out} already holds a render (render_report.json); pass --force to render again")
+        return
+    stray = [name for name in OWNED if os.path.exists(os.path.join(out, name))]
+    if stray:
+        raise RenderError(f"{out} holds {', '.join(stray)} but no render_report.json: remove them or choose "
+                          "another --out")
+
+
+def _check_settings(width, height, device, samples, threads, limit, single_focal) -> None:
     if width * 3 != height * 4:
         raise RenderError(f"--size {width}x{height}: images are 4:3 (e.g. 256x192, 1024x768)")
     if device not in DEVICES:
@@ -277,48 +316,38 @@ def render(plan: str, scenes: str, out: str, *, samples: int = 64, width: int = 
         raise RenderError("--samples and --threads must be ≥ 1, --limit ≥ 0")
     if single_focal is not None and not single_focal > 0:
         raise RenderError(f"--single-focal {single_focal}: fx / width must be > 0")
-    bands = load_plan(plan)
-    scene_list = parse_scenes(scenes)
-    report_path = os.path.join(out, "render_report.json")
-    if os.path.exists(report_path) and not force:
-        raise RenderError(f"{out} already holds a render (render_report.json); pass --force to render again")
-    blender = check_env(venv)
-    counts = scale_counts([int(b["count"]) for b in bands], limit)
-    views = plan_views(diverse_focals(bands, counts, seed), scene_list, variant, single_focal)
-    job = make_job(views, scene_list, width=width, height=height, samples=samples, seed=seed, threads=threads,
-                   device=device, denoise=denoise)
-    work = os.path.join(out, "_work")
-    shutil.rmtree(work, ignore_errors=True)
-    os.makedirs(work)
-    write_json(os.path.join(work, "job.json"), job)
-    log(f"rendering {len(views)} views ({variant}) of {len(scene_list)} scenes at {width}×{height}, {samples} spp")
-    started = time.perf_counter()
-    rc = run_blender(os.path.join(work, "job.json"), venv)
-    seconds = time.perf_counter() - started
-    report = _convert_all(views, scene_list, job, work, out, blender, rc)
-    report.update(plan=os.path.abspath(plan), variant=variant, width=width, height=height, samples=samples,
-                  threads=threads, seed=seed, device=device, denoise=denoise, blender=blender, limit=limit,
-                  planned=sum(int(b["count"]) for b in bands), seconds=seconds)
-    write_json(report_path, report)
-    return report
 
 
-def run_blender(job_path: str, venv: str | None = None) -> int:
-    """Run the Blender script on a job (isolated mode: the script's folder must not shadow the stdlib); its
-    output goes to ``_work/blender.log``. Returns the exit code."""
-    with open(os.path.join(os.path.dirname(job_path), "blender.log"), "w") as log_file:
-        return subprocess.run([env_python(venv), "-I", SCRIPT, job_path], stdout=log_file, stderr=subprocess.STDOUT,
-                              stdin=subprocess.DEVNULL).returncode
+def run_blender(job_path: str, total: int, venv: str | None = None, log=print) -> int:
+    """Run the Blender script on a job (isolated mode: the script's folder must not shadow the stdlib), its output
+    into ``_work/blender.log``, logging progress from its ``results.json``. Returns the exit code."""
+    work = os.path.dirname(job_path)
+    done = 0
+    with open(os.path.join(work, "blender.log"), "w") as log_file:
+        process = subprocess.Popen([env_python(venv), "-I", SCRIPT, job_path], stdout=log_file,
+                                   stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        while process.poll() is None:
+            time.sleep(0.5)
+            now = len(_results(work))
+            if now >= done + max(1, total // 10):
+                done = now
+                log(f"  {done}/{total} views")
+    return process.returncode
 
 
-def _convert_all(views, scenes, job, work, out, blender, rc) -> dict:
+def _results(work: str) -> dict[str, dict]:
+    """The Blender script's records so far, by view id (empty when it has written none)."""
     import json
 
     try:
         with open(os.path.join(work, "results.json")) as f:
-            records = {r["id"]: r for r in json.load(f)["views"]}
-    except (OSError, ValueError):
-        records = {}
+            return {r["id"]: r for r in json.load(f)["views"]}
+    except (OSError, ValueError, KeyError):
+        return {}
+
+
+def _convert_all(views, scenes, job, work, out, blender, rc) -> dict:
+    records = _results(work)
     entries = []
     for view in views:
         record = records.get(view["id"], {"status": "skipped", "reason": f"blender_exit_{rc}: see _work/blender.log"})

@@ -292,6 +292,19 @@ def test_the_rendered_fill_closes_the_gap_that_curate_focal_found(blender, tmp_p
         assert row["share_within"] > 3 * coverage[row["benchmark"]]
 
 
+def test_an_empty_plan_renders_nothing_and_an_earlier_render_is_replaced_only_with_force(blender, tmp_path):
+    plan = write_plan(tmp_path / "plan.json", [])
+    report = R.render(plan, "room", str(tmp_path / "out"), **SMALL)
+    assert report["rendered"] == report["skipped"] == 0 and report["views"] == []
+    with pytest.raises(R.RenderError, match="already holds a render .* --force"):
+        R.render(plan, "room", str(tmp_path / "out"), **SMALL)
+    assert R.render(plan, "room", str(tmp_path / "out"), force=True, **SMALL)["rendered"] == 0
+    (tmp_path / "other" / "diverse").mkdir(parents=True)
+    with pytest.raises(R.RenderError, match="holds diverse but no render_report.json"):
+        R.render(plan, "room", str(tmp_path / "other"), **SMALL)
+    assert (tmp_path / "other" / "diverse").is_dir()
+
+
 MAKE_BLEND = """
 import importlib.util, math, sys, bpy
 spec = importlib.util.spec_from_file_location("blender_script", sys.argv[-2])
