@@ -244,7 +244,7 @@ def set_pose(bpy, cam, trajectory, t: float) -> None:
     cam.matrix_world = _look_matrix(*pose_on(trajectory, t))
 
 
-def check_pose(bpy, cam, max_sky: float) -> tuple[str | None, float | None]:
+def check_pose(bpy, cam, max_sky: float, scale: float = 1.0) -> tuple[str | None, float | None]:
     """(reason or None, sky fraction or None). Reasons: camera_inside_geometry, too_close_to_surface, too_much_sky."""
     from mathutils import Vector
 
@@ -256,7 +256,7 @@ def check_pose(bpy, cam, max_sky: float) -> tuple[str | None, float | None]:
         hit, location, normal, *_ = sc.ray_cast(depsgraph, origin, direction)
         if hit and normal.dot(direction) > 0:
             return "camera_inside_geometry", None
-        if hit and (location - origin).length < CLEARANCE:
+        if hit and (location - origin).length * scale < CLEARANCE:  # metres (scale: metres per unit)
             return "too_close_to_surface", None
     rotation = cam.matrix_world.to_3x3()
     frame = cam.data.view_frame(scene=sc)  # the 4 corners of the image plane at z = −1 (camera axes)
@@ -356,7 +356,7 @@ def render_scene(bpy, job: dict, scene: dict, results: list, out_dir: str) -> No
             set_pose(bpy, cam, trajectories[name], t)
             cam.data.lens, cam.data.sensor_width = view["lens_mm"], view["sensor_width"]
             bpy.context.view_layer.update()
-            reason, sky = check_pose(bpy, cam, max_sky)
+            reason, sky = check_pose(bpy, cam, max_sky, scale)
             record.update(sky_fraction=sky, matrix_world=[list(row) for row in cam.matrix_world])
             if reason:
                 record.update(status="skipped", reason=reason)

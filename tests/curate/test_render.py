@@ -306,8 +306,8 @@ def test_an_empty_plan_renders_nothing_and_an_earlier_render_is_replaced_only_wi
 
 
 MAKE_BLEND = """
-import importlib.util, math, sys, bpy
-spec = importlib.util.spec_from_file_location("blender_script", sys.argv[-2])
+import importlib.util, json, math, sys, bpy
+spec = importlib.util.spec_from_file_location("blender_script", sys.argv[-3])
 script = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(script)
 script.build_procedural(bpy, "wall")
@@ -316,12 +316,12 @@ sc.unit_settings.scale_length = 2.0  # one Blender unit is 2 m: the wall's face 
 cam = bpy.data.objects.new("shot", bpy.data.cameras.new("shot"))
 sc.collection.objects.link(cam)
 sc.camera = cam
-cam.rotation_euler = (math.pi / 2, 0, 0)  # looking along +y
 sc.frame_start, sc.frame_end = 1, 9
-for frame, x in ((1, -1.0), (9, 1.0)):
-    cam.location = (x, 0, 0)
+for frame, location, turn in json.loads(sys.argv[-1]):
+    cam.location, cam.rotation_euler = location, (math.pi / 2, 0, math.radians(turn))  # turn 0: looking along +y
     cam.keyframe_insert("location", frame=frame)
-bpy.ops.wm.save_as_mainfile(filepath=sys.argv[-1])
+    cam.keyframe_insert("rotation_euler", frame=frame)
+bpy.ops.wm.save_as_mainfile(filepath=sys.argv[-2])
 xs = []
 for frame in (2, 5, 8):  # the frames nearest to t = 1/6, 1/2, 5/6 of 1 … 9
     sc.frame_set(frame)
@@ -330,13 +330,19 @@ print("XS", *xs)
 """
 
 
-def test_a_user_blend_renders_along_its_camera_animation_in_its_units(blender, tmp_path):
+def make_blend(path, keys) -> list[float]:
+    """A .blend of the calibration wall (unit scale 2 m) whose camera moves through ``keys`` (frame, location,
+    turn in degrees about z); returns the camera's x in metres at frames 2, 5 and 8, as Blender evaluates them."""
     import subprocess
 
+    made = subprocess.run([R.env_python(), "-I", "-c", MAKE_BLEND, R.SCRIPT, str(path), json.dumps(keys)],
+                          check=True, capture_output=True, text=True)
+    return [2.0 * float(x) for x in next(ln for ln in made.stdout.splitlines() if ln.startswith("XS")).split()[1:]]
+
+
+def test_a_user_blend_renders_along_its_camera_animation_in_its_units(blender, tmp_path):
     blend = tmp_path / "my_set.blend"
-    made = subprocess.run([R.env_python(), "-I", "-c", MAKE_BLEND, R.SCRIPT, str(blend)], check=True,
-                          capture_output=True, text=True)
-    expected = [2.0 * float(x) for x in next(ln for ln in made.stdout.splitlines() if ln.startswith("XS")).split()[1:]]
+    expected = make_blend(blend, [(1, (-1, 0, 0), 0), (9, (1, 0, 0), 0)])
     report = R.render(write_plan(tmp_path / "plan.json", [((0.5, 0.6), 3)]), str(blend), str(tmp_path / "out"),
                       **SMALL)
     assert report["rendered"] == 3, report["views"]
@@ -348,3 +354,17 @@ def test_a_user_blend_renders_along_its_camera_animation_in_its_units(blender, t
         assert np.allclose(pose[:3, 2], [0, 1, 0], atol=1e-6)  # OpenCV z forward = the file camera's view
         xs.append(pose[0, 3])
     assert np.allclose(sorted(xs), sorted(expected), atol=1e-5) and expected[0] < -1  # in metres
+
+
+def test_invalid_poses_are_skipped_with_their_reason_and_the_run_goes_on(blender, tmp_path):
+    make_blend(tmp_path / "inside.blend", [(1, (0, 5.5, 0), 0)])  # in the wall (y 5 … 6 units)
+    make_blend(tmp_path / "near.blend", [(1, (0, 4.95, 0), 0)])  # 0.05 units = 0.1 m from its face
+    make_blend(tmp_path / "away.blend", [(1, (0, 0, 0), 180)])  # looking at nothing
+    scenes = ",".join(str(tmp_path / f"{n}.blend") for n in ("inside", "near", "away")) + ",wall"
+    report = R.render(write_plan(tmp_path / "plan.json", [((0.5, 0.6), 4)]), scenes, str(tmp_path / "out"), **SMALL)
+    reasons = {e["scene"]: e["reason"] for e in report["views"]}
+    assert reasons == {"inside": "camera_inside_geometry", "near": "too_close_to_surface", "away": "too_much_sky",
+                       "wall": None}
+    assert report["rendered"] == 1 and report["skipped_reasons"] == {
+        "camera_inside_geometry": 1, "too_close_to_surface": 1, "too_much_sky": 1}
+    assert sorted(p.name for p in (tmp_path / "out" / "diverse").iterdir()) == ["wall"]
