@@ -84,6 +84,9 @@ def setup_env(path: str | None = None, python: str = "python3.11", log=print) ->
         return check_env(path)
     except RenderError:
         pass
+    if os.path.exists(target) and not os.path.isfile(os.path.join(target, "pyvenv.cfg")):
+        raise RenderError(f"the Blender venv path {target} ({ENV_VAR}) exists and is not a virtual environment: "
+                          "it is left alone; choose another path")  # a broken venv of ours is replaced below
     found = shutil.which(python) or python
     try:
         version = subprocess.run([found, "-c", "import sys; print('%d.%d' % sys.version_info[:2])"],
@@ -116,13 +119,17 @@ def load_plan(path: str) -> list[dict]:
     if not isinstance(plan, dict) or not isinstance(plan.get("bands"), list):
         raise RenderError(f"--plan {path}: needs key 'bands' (a list), as `curate focal` writes in render_plan.json")
     for i, band in enumerate(plan["bands"]):
-        missing = [k for k in BAND_KEYS if k not in band]
+        missing = [k for k in BAND_KEYS if k not in band] if isinstance(band, dict) else list(BAND_KEYS)
         if missing:
             raise RenderError(f"--plan {path}: bands[{i}] lacks {', '.join(missing)} (needs {', '.join(BAND_KEYS)})")
-        lo, hi = (float(v) for v in band["fx_norm_range"])
-        if not 0 < lo < hi or int(band["count"]) < 0:
+        try:
+            lo, hi = (float(v) for v in band["fx_norm_range"])
+            ok = 0 < lo < hi and int(band["count"]) == band["count"] >= 0
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
             raise RenderError(f"--plan {path}: bands[{i}]: fx_norm_range must be [lo, hi] with 0 < lo < hi and "
-                              f"count ≥ 0, got {band['fx_norm_range']} and {band['count']}")
+                              f"count an integer ≥ 0, got {band['fx_norm_range']!r} and {band['count']!r}")
     return plan["bands"]
 
 

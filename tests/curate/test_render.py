@@ -38,6 +38,11 @@ def test_a_bad_plan_or_scene_fails_naming_the_key_and_the_choices(tmp_path):
         R.load_plan(str(tmp_path / "q.json"))
     with pytest.raises(R.RenderError, match="0 < lo < hi"):
         R.load_plan(write_plan(tmp_path / "r.json", [((0.7, 0.6), 2)]))
+    for band in ({"fx_norm_range": [0.5], "count": 2}, {"fx_norm_range": [0.5, 0.6], "count": "two"},
+                 {"fx_norm_range": [0.5, 0.6], "count": 2.5}):
+        (tmp_path / "s.json").write_text(json.dumps({"bands": [band]}))
+        with pytest.raises(R.RenderError, match=r"bands\[0\]: fx_norm_range must be \[lo, hi\]"):
+            R.load_plan(str(tmp_path / "s.json"))
     with pytest.raises(R.RenderError, match="unknown scene 'kitchen': choose from room, street, table, wall"):
         R.parse_scenes("room,kitchen")
     with pytest.raises(R.RenderError, match="--variant 'many': choose one of diverse, single, both"):
@@ -104,6 +109,11 @@ def test_the_blender_venv_needs_python_3_11_and_says_how_to_make_it(tmp_path, mo
     with pytest.raises(R.RenderError, match="is Python not found"):
         R.setup_env(python=str(tmp_path / "no-such-python"))
     assert not (tmp_path / "venv").exists()
+    (tmp_path / "venv").mkdir()  # not a venv: never deleted
+    (tmp_path / "venv" / "keep.txt").write_text("mine")
+    with pytest.raises(R.RenderError, match="is not a virtual environment"):
+        R.setup_env(python="python3.11")
+    assert (tmp_path / "venv" / "keep.txt").exists()
 
 
 # --------------------------------------------------------------------------------------------- Blender
