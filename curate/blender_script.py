@@ -238,8 +238,11 @@ def _look_matrix(location, look_at):
 def set_pose(bpy, cam, trajectory, t: float) -> None:
     if trajectory[0] == "frames":  # a user .blend's (animated) camera
         _, start, end, name = trajectory
+        from mathutils import Matrix
+
         bpy.context.scene.frame_set(int(round(start + t * (end - start))))
-        cam.matrix_world = bpy.data.objects[name].matrix_world.copy()
+        location, rotation, _ = bpy.data.objects[name].matrix_world.decompose()  # the object's scale dropped
+        cam.matrix_world = Matrix.Translation(location) @ rotation.to_matrix().to_4x4()
         return
     cam.matrix_world = _look_matrix(*pose_on(trajectory, t))
 

@@ -175,6 +175,10 @@ def parse_scenes(spec: str) -> list[dict]:
             raise RenderError(f"--scenes: unknown scene {item!r}: choose from {', '.join(B.SCENES)} or a .blend path")
     if not scenes:
         raise RenderError(f"--scenes is empty: choose from {', '.join(B.SCENES)} or .blend paths")
+    names = [s["name"] for s in scenes]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise RenderError(f"--scenes names {', '.join(twice)} more than once (scene names are output folders)")
     return scenes
 
 
@@ -258,11 +262,11 @@ def convert_view(exr: str, record: dict, view: dict, scene: dict, job: dict, out
     meta = {
         "intrinsics": k, "cam_to_world": pose, "gravity": pose[:3, :3].T @ np.array([0.0, 0.0, -1.0]),
         "label_type": "synthetic", "metric": True, "domain": scene["domain"], "scene": scene["name"],
-        "lineage": {"renderer": f"blender {blender} cycles", "scene": scene["name"], "blend": scene["blend"],
-                    "trajectory": record["trajectory"], "t": record["t"], "lens_mm": record["lens_mm"],
-                    "sensor_width_mm": record["sensor_width"], "fx_norm_requested": view["fx_norm"],
-                    "variant": view["variant"], "seed": job["seed"], "samples": job["samples"],
-                    "view": view["id"]},
+        "lineage": {"renderer": f"blender {blender} cycles", "scene": scene["name"],
+                    "blend": scene["blend"] and os.path.basename(scene["blend"]), "trajectory": record["trajectory"],
+                    "t": record["t"], "lens_mm": record["lens_mm"], "sensor_width_mm": record["sensor_width"],
+                    "fx_norm_requested": view["fx_norm"], "variant": view["variant"], "seed": job["seed"],
+                    "samples": job["samples"], "view": view["id"]},
     }
     with open(os.path.join(folder, "meta.json"), "wb") as f:
         f.write(encode_json(meta))

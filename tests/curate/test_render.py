@@ -45,6 +45,8 @@ def test_a_bad_plan_or_scene_fails_naming_the_key_and_the_choices(tmp_path):
             R.load_plan(str(tmp_path / "s.json"))
     with pytest.raises(R.RenderError, match="unknown scene 'kitchen': choose from room, street, table, wall"):
         R.parse_scenes("room,kitchen")
+    with pytest.raises(R.RenderError, match="names room more than once"):
+        R.parse_scenes("room,street,room")
     with pytest.raises(R.RenderError, match="--variant 'many': choose one of diverse, single, both"):
         R.plan_views([0.6], R.parse_scenes("room"), "many", None)
     plan = write_plan(tmp_path / "ok.json", [((0.5, 0.6), 2)])
