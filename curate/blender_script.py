@@ -7,7 +7,8 @@ that pulls OpenCV and numpy 2, while the ``bpy`` wheel needs numpy < 2.
 Blender's world is Z-up, in metres (times the scene's ``unit_settings.scale_length`` for a user ``.blend``).
 A Blender camera looks down its local −Z axis with +Y up; the driver turns ``matrix_world`` into OpenCV axes.
 Per view the script writes ``VIEW.exr`` (OPEN_EXR_MULTILAYER: ``ViewLayer.Combined.{R,G,B,A}`` linear RGB and
-``ViewLayer.Depth.Z``, planar depth, about 1e10 where no surface was hit) and a record in ``results.json``:
+``ViewLayer.Depth.Z``, planar depth, about 1e10 where no surface was hit; a .blend's active view layer under
+its own name) and a record in ``results.json``:
 ``status`` ok | skipped (with ``reason``), ``matrix_world``, ``lens_mm``, ``sensor_width``, ``sky_fraction``,
 ``seconds``.
 
@@ -297,7 +298,11 @@ def configure(bpy, job: dict) -> None:
     sc.view_settings.look = "None"
     sc.view_settings.exposure = 0.0
     sc.view_settings.gamma = 1.0
-    sc.view_layers[0].use_pass_z = True
+    sc.render.use_compositing = sc.render.use_sequencer = sc.render.use_motion_blur = False  # a .blend's own
+    active = bpy.context.view_layer
+    for layer in sc.view_layers:  # one layer: its passes are the EXR's only ``LAYER.Combined.*`` and ``LAYER.Depth.Z``
+        layer.use = layer == active
+    active.use_pass_z = True
     image = sc.render.image_settings
     if hasattr(image, "media_type"):  # Blender ≥ 5.0
         image.media_type = "MULTI_LAYER_IMAGE"
@@ -340,10 +345,10 @@ def render_scene(bpy, job: dict, scene: dict, results: list, out_dir: str) -> No
     """Build (or open) one scene, then check and render each of its views; a failed view is recorded, skipped."""
     if scene["blend"]:
         bpy.ops.wm.open_mainfile(filepath=scene["blend"])
-        trajectories, max_sky = blend_trajectories(bpy), scene["max_sky"]
+        trajectories = blend_trajectories(bpy)
     else:
         build_procedural(bpy, scene["name"])
-        trajectories, max_sky = SCENES[scene["name"]]["trajectories"], SCENES[scene["name"]]["max_sky"]
+        trajectories = SCENES[scene["name"]]["trajectories"]
     configure(bpy, job)
     sc = bpy.context.scene
     cam = new_camera(bpy)
@@ -359,7 +364,7 @@ def render_scene(bpy, job: dict, scene: dict, results: list, out_dir: str) -> No
             set_pose(bpy, cam, trajectories[name], t)
             cam.data.lens, cam.data.sensor_width = view["lens_mm"], view["sensor_width"]
             bpy.context.view_layer.update()
-            reason, sky = check_pose(bpy, cam, max_sky, scale)
+            reason, sky = check_pose(bpy, cam, scene["max_sky"], scale)
             record.update(sky_fraction=sky, matrix_world=[list(row) for row in cam.matrix_world])
             if reason:
                 record.update(status="skipped", reason=reason)

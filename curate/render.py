@@ -245,9 +245,9 @@ def intrinsics_of(lens_mm: float, sensor_width: float, width: int, height: int) 
 
 def convert_view(exr: str, record: dict, view: dict, scene: dict, job: dict, out: str, blender: str) -> str:
     """One rendered view → ``out/VARIANT/SCENE/TRAJECTORY/SLOT/{image.png, depth.exr, meta.json}``; its folder."""
-    channels = read_multilayer(exr)
-    rgb = np.stack([channels[f"ViewLayer.Combined.{c}"] for c in "RGB"], axis=-1)
-    z = channels["ViewLayer.Depth.Z"].astype(np.float64)
+    channels = {name.split(".", 1)[-1]: pixels for name, pixels in read_multilayer(exr).items()}  # layer dropped
+    rgb = np.stack([channels[f"Combined.{c}"] for c in "RGB"], axis=-1)
+    z = channels["Depth.Z"].astype(np.float64)
     scale = float(record.get("scale_length", 1.0))
     depth = np.where(z >= B.SKY_Z, np.inf, z * scale).astype(np.float32)
     pose = camera_to_world(record["matrix_world"], scale)

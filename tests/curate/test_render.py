@@ -325,6 +325,7 @@ spec.loader.exec_module(script)
 script.build_procedural(bpy, "wall")
 sc = bpy.context.scene
 sc.unit_settings.scale_length = 2.0  # one Blender unit is 2 m: the wall's face is 10 m away
+sc.view_layers[0].name = "Shot"  # the EXR's channels are then Shot.Combined.R …
 cam = bpy.data.objects.new("shot", bpy.data.cameras.new("shot"))
 sc.collection.objects.link(cam)
 sc.camera = cam
