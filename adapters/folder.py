@@ -12,8 +12,7 @@ MoGe's convention: pixel (i, j) is at ((j + 0.5)/W, (i + 0.5)/H), so cx = cx_n·
 (metres per stored unit); ``label_type`` (synthetic | sfm | lidar) and ``metric`` (bool), unless given for the
 whole source with ``--set folder.label_type=…`` / ``folder.metric=…``; optional ``cam_to_world`` (4×4, OpenCV
 axes), ``gravity`` (unit "down" in camera axes), ``domain``, ``scene``, ``lineage`` (an object, kept in the
-sample's lineage). A folder without ``meta.json`` is not
-a sample.
+sample's lineage). A folder without ``meta.json`` is not a sample.
 
 **MoGe's training instances** (``ROOT/.index.txt`` listing instance folders, each with ``image.jpg``, a log
 ``depth.png`` and ``meta.json`` whose ``intrinsics`` are *normalised*) are read as they are: ``folder.layout``

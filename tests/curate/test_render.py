@@ -248,6 +248,12 @@ def test_rendered_views_ingest_as_synthetic_metric_and_are_all_kept(scenes, tmp_
 
     rows = pq.read_table(tmp_path / "RUN" / "manifests").to_pylist()
     assert {r["label_type"] for r in rows} == {"synthetic"} and all(r["metric"] for r in rows)
+    import tarfile
+
+    shard = next((tmp_path / "RUN" / "shards").glob("*.tar"))
+    with tarfile.open(shard) as tar:
+        meta = json.loads(tar.extractfile(next(m for m in tar if m.name.endswith(".meta.json"))).read())
+    assert meta["lineage"]["variant"] == "diverse" and meta["lineage"]["renderer"].startswith("blender 5.0")
     rgb = decode_rgb((out / report_folder(out, "table")).joinpath("image.png").read_bytes())
     assert rgb.shape == (96, 128, 3) and rgb.std() > 5
 
