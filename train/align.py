@@ -36,14 +36,18 @@ def solve_1d(x: torch.Tensor, y: torch.Tensor, w: torch.Tensor, trunc: float | N
         sign = torch.where(x < 0, -1.0, 1.0).to(x.dtype)
         x, y = x * sign, y * sign
         wx, wy = w * x, w * y
-        vertex = y / (x + EPS)
+        # An element with w·x = 0 is constant in a: its vertex and corners go to +inf, where it counts as flat.
+        live = wx > 0
+        safe = torch.where(live, wx, 1.0)
+        vertex = torch.where(live, wy / safe, torch.inf)
         if trunc is None:
             order = vertex.argsort(dim=-1)
             cum = wx.gather(-1, order).cumsum(-1)
             first = (2 * cum - cum[..., -1:] >= 0).to(torch.int8).argmax(dim=-1, keepdim=True)
             index = order.gather(-1, first)
         else:
-            lo, hi = (wy - trunc) / (wx + EPS), (wy + trunc) / (wx + EPS)
+            lo = torch.where(live, (wy - trunc) / safe, torch.inf)
+            hi = torch.where(live, (wy + trunc) / safe, torch.inf)
             n_a, sx_a, sy_a = _prefix(vertex, wx, wy, vertex)
             n_b, sx_b, sy_b = _prefix(lo, wx, wy, vertex)
             n_c, sx_c, sy_c = _prefix(hi, wx, wy, vertex)
@@ -52,9 +56,9 @@ def solve_1d(x: torch.Tensor, y: torch.Tensor, w: torch.Tensor, trunc: float | N
             # k with hi < a or a ≤ lo: flat at trunc; lo < a ≤ vertex: w·y − a·w·x; vertex < a < hi: a·w·x − w·y.
             value = (trunc * (n_c + n - n_b) + a * (sx_a - sx_c) - (sy_a - sy_c)
                      + (sy_b - sy_a) - a * (sx_b - sx_a))
-            value = torch.where(w.sum(-1, keepdim=True) > 0, value, 0)
-            index = value.argmin(dim=-1, keepdim=True)
+            index = torch.where(live, value, torch.inf).argmin(dim=-1, keepdim=True)
         a = vertex.gather(-1, index)
+        a = torch.where(torch.isfinite(a), a, 0.0)
         residual = w * (a * x - y).abs()
         if trunc is not None:
             residual = residual.clamp(max=trunc)
@@ -134,12 +138,12 @@ def _scale_from(points, target, anchor, index, shift_axes):
         g[rows, a].reshape(*lead, 3)
 
 
-def _align(points, target, w, trunc, shift_axes, anchors):
+def _align(points, target, w, trunc, shift_axes, anchors, positive: bool = True):
     shift_axes = torch.as_tensor(shift_axes, dtype=points.dtype, device=points.device)
     with torch.no_grad():
         anchor, index, _ = _anchor_solve(points.detach(), target, w, trunc, shift_axes, anchors)
     scale, p_anchor, g_anchor = _scale_from(points, target, anchor, index, shift_axes)
-    usable = (scale > 0) & (w.sum(-1) > 0)
+    usable = ((scale > 0) | (not positive)) & (w.sum(-1) > 0)
     scale = torch.where(usable, scale, 0)
     shift = torch.where(usable[..., None], (g_anchor - scale[..., None] * p_anchor) * shift_axes, 0)
     return scale, shift
@@ -156,17 +160,11 @@ def align_points_scale_xyz_shift(points, target, w, trunc: float | None = None, 
     return _align(points, target, w, trunc, (1.0, 1.0, 1.0), anchors)
 
 
-def align_depth_affine(depth, target, w):
-    """(s, t) minimising Σ_k w_k·|s·d_k + t − D_k| (anchor over t, then the weighted median): evaluation's
-    affine-invariant depth alignment. Inputs …×n."""
-    x = depth.detach()[..., None, :] - depth.detach()[..., :, None]
-    y = target[..., None, :] - target[..., :, None]
-    _, value, index = solve_1d(x, y, w[..., None, :].expand_as(x))
-    value = torch.where(w > 0, value, torch.inf)
-    anchor = value.argmin(dim=-1, keepdim=True)
-    k = index.gather(-1, anchor)
-    xa, ya = depth.gather(-1, anchor), target.gather(-1, anchor)
-    xk, yk = depth.gather(-1, k), target.gather(-1, k)
-    dx = xk - xa
-    scale = (yk - ya) / torch.where(dx.abs() < EPS, EPS, dx)
-    return scale[..., 0], (ya - scale * xa)[..., 0]
+def align_depth_affine(depth, target, w, anchors: int = 0):
+    """(s, t) minimising Σ_k w_k·|s·d_k + t − D_k|: evaluation's affine-invariant depth alignment (no
+    truncation), the z-shift solver on points (0, 0, d). A negative scale is kept: an inverted prediction is
+    scored as such. Inputs …×n."""
+    zero = torch.zeros_like(depth)
+    scale, shift = _align(torch.stack([zero, zero, depth], -1), torch.stack([zero, zero, target], -1), w, None,
+                          (0.0, 0.0, 1.0), anchors, positive=False)
+    return scale, shift[..., 2]

@@ -47,6 +47,7 @@ DEFAULTS: dict = {
     "optim": {
         "lr_encoder": 1e-5,
         "lr_decoder": 1e-4,
+        "lr_fields": 0.0,         # the Stage-2 scale and ray heads; 0 = lr_decoder
         "halve_every": 20000,     # both learning rates halve every this many steps
         "weight_decay": 0.01,
         "grad_clip": 1.0,

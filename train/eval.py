@@ -40,13 +40,15 @@ def depth_metrics(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> 
     return float(abs_rel), float((ratio < 1.25).double().mean())
 
 
-def align_relative_depth(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, resolution: int = 64):
-    """pred H×W aligned by (s, t) = anchor-L1 fit on the lr sample with weights 1/d (no truncation)."""
+def align_relative_depth(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, resolution: int = 64,
+                         anchors: int = 0):
+    """pred H×W aligned by (s, t) = anchor-L1 fit on the lr sample with weights 1/d (no truncation; every
+    anchor unless ``anchors`` > 0, see `train.align`)."""
     index, lr_valid = masked_nearest_pick(valid[None], resolution)
     d_hat = gather_pixels(pred[None], index)[0]
     d = gather_pixels(torch.where(valid, gt, 0.0)[None], index)[0]
     w = lr_valid[0] / d.clamp_min(1e-6)
-    scale, shift = align_depth_affine(d_hat.double(), d.double(), w.double())
+    scale, shift = align_depth_affine(d_hat.double(), d.double(), w.double(), anchors)
     return scale * pred.double() + shift
 
 
@@ -57,7 +59,7 @@ def ray_metrics(points: torch.Tensor, intrinsics: torch.Tensor, valid: torch.Ten
 
 
 def evaluate(checkpoint: str, runs: list[str], limit: int | None = None, tokens: int | None = None,
-             device: str = "auto") -> dict:
+             device: str = "auto", anchors: int = 0) -> dict:
     state = load_checkpoint(checkpoint)
     cfg = state["config"]
     model = build_model({**cfg, "model": {**cfg["model"], "pretrained": ""}})
@@ -81,7 +83,8 @@ def evaluate(checkpoint: str, runs: list[str], limit: int | None = None, tokens:
                 continue
             out = model(batch["rgb"], tokens or cfg["model"]["eval_tokens"])
             gt = batch["depth"][0].float()
-            _add(sums["relative"], depth_metrics(align_relative_depth(out["points"][0, ..., 2], gt, valid), gt, valid))
+            relative = align_relative_depth(out["points"][0, ..., 2], gt, valid, anchors=anchors)
+            _add(sums["relative"], depth_metrics(relative, gt, valid))
             if stage2:
                 if bool(batch["metric"][0]):
                     _add(sums["metric"], depth_metrics(out["metric_points"][0, ..., 2], gt, valid))
@@ -112,10 +115,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--limit", type=int, default=None, help="evaluate at most N samples")
     parser.add_argument("--tokens", type=int, default=None, help="token budget (default: the config's eval_tokens)")
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    parser.add_argument("--anchors", type=int, default=0, help="anchors tried by the relative alignment: 0 = all "
+                        "(exact, as MoGe; O(n²) on 64×64 samples), N = two rounds of N (fast on a CPU)")
     args = parser.parse_args(argv)
     try:
         result = evaluate(args.checkpoint, [r for r in args.runs.split(",") if r], args.limit, args.tokens,
-                          args.device)
+                          args.device, args.anchors)
     except (StreamError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

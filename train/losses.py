@@ -35,8 +35,9 @@ def _zero_invalid(gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 def global_loss(pred, gt, valid, align_resolution: int = 48, trunc: float = 1.0, anchors: int = 0):
     """Σ (1/z)·|s·p̂ + t − p| over valid pixels, (s, t_z) robustly aligned on a masked-nearest
     ``align_resolution``² sample with weights 1/max(z, 0.01) and per-coordinate truncation at a relative error
-    of ``trunc`` (``anchors``: see `train.align`; 0 = exact). Full-resolution weights 1/max(z, 1e-5) are clamped to 10× their mean; the mean runs over all
-    H×W×3 entries (MoGe), so sparse GT gives a smaller loss. Returns (loss B, scale B detached, shift B×3)."""
+    of ``trunc`` (``anchors``: see `train.align`; 0 = exact). Full-resolution weights 1/max(z, 1e-5) are
+    clamped to 10× their mean; the mean runs over all H×W×3 entries (MoGe), so sparse GT gives a smaller loss.
+    Returns (loss B, scale B detached, shift B×3)."""
     b = pred.shape[0]
     g = _zero_invalid(gt, valid)
     index, lr_valid = masked_nearest_pick(valid, align_resolution)
@@ -61,6 +62,12 @@ def _anchors(valid: torch.Tensor, count: int, generator: torch.Generator | None)
     return torch.multinomial(probs, count, replacement=True, generator=generator)
 
 
+def patch_radius(height: int, width: int, focal: torch.Tensor, level: int, z: torch.Tensor):
+    """(r2d, r3d): the window half-size ⌈(0.5/level)·√(W²+H²)⌉ in pixels and the sphere radius
+    α·z·√(W²+H²)/(2f) = (0.5/level)·z/focal with α = 1/level and MoGe's normalised ``focal`` = f/√(W²+H²)."""
+    return int(math.ceil(0.5 / level * math.hypot(height, width))), (0.5 / level) * z / focal
+
+
 def local_loss(pred, gt, valid, intrinsics, global_scale, level: int, align_resolution: int, num_patches: int,
                trunc: float = 1.0, min_points: int = 32, generator: torch.Generator | None = None,
                anchors: int = 0):
@@ -72,11 +79,11 @@ def local_loss(pred, gt, valid, intrinsics, global_scale, level: int, align_reso
     max(z, 0.1·harmonic-mean z); per image: sum over patches / ``num_patches``."""
     b, h, w = valid.shape
     device = pred.device
-    diag = math.hypot(h, w)
-    radius_px = int(math.ceil(0.5 / level * diag))
     g = _zero_invalid(gt, valid)
     focal = focal_normalised(intrinsics, h, w)
     anchor = _anchors(valid, num_patches, generator)  # B×N
+    g_anchor = gather_pixels(g, anchor)  # B×N×3
+    radius_px, r3d = patch_radius(h, w, focal[:, None], level, g_anchor[..., 2])
     ay, ax = anchor // w, anchor % w
     offsets = torch.arange(-radius_px, radius_px + 1, device=device)
     side = len(offsets)
@@ -87,8 +94,6 @@ def local_loss(pred, gt, valid, intrinsics, global_scale, level: int, align_reso
     p_win = gather_pixels(pred, flat).reshape(b, num_patches, side * side, 3)
     g_win = gather_pixels(g, flat).reshape(b, num_patches, side * side, 3)
     v_win = gather_pixels(valid, flat).reshape(b, num_patches, side * side) & inside.reshape(b, num_patches, -1)
-    g_anchor = gather_pixels(g, anchor)  # B×N×3
-    r3d = (0.5 / level) * g_anchor[..., 2] / focal[:, None]
     in_sphere = (g_win - g_anchor[:, :, None]).norm(dim=-1) <= r3d[..., None]
     patch = v_win & in_sphere & gather_pixels(valid, anchor)[..., None]
 

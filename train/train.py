@@ -63,17 +63,22 @@ def build_model(cfg: dict) -> GeometryModel:
 
 
 def build_optimizer(model: GeometryModel, cfg: dict) -> torch.optim.AdamW:
-    """AdamW with two groups: the encoder at ``lr_encoder`` and everything else at ``lr_decoder``. In Stage 1 the
-    scale and ray heads are frozen (no loss reaches them)."""
+    """AdamW with three groups: the encoder at ``lr_encoder``, the Stage-2 scale and ray heads at ``lr_fields``
+    (default ``lr_decoder``), everything else at ``lr_decoder``. In Stage 1 the scale and ray heads are frozen
+    (no loss reaches them)."""
+    fields = model.stage2_parameters()
     if cfg["stage"] == 1:
-        for p in model.stage2_parameters():
+        for p in fields:
             p.requires_grad_(False)
     optim = cfg["optim"]
-    groups = [{"params": [p for p in model.encoder_parameters() if p.requires_grad], "lr": optim["lr_encoder"],
-               "base_lr": optim["lr_encoder"], "name": "encoder"},
-              {"params": [p for p in model.decoder_parameters() if p.requires_grad], "lr": optim["lr_decoder"],
-               "base_lr": optim["lr_decoder"], "name": "decoder"}]
-    return torch.optim.AdamW(groups, weight_decay=optim["weight_decay"])
+    field_ids = {id(p) for p in fields}
+    rates = {"encoder": optim["lr_encoder"], "decoder": optim["lr_decoder"],
+             "fields": optim["lr_fields"] or optim["lr_decoder"]}
+    members = {"encoder": list(model.encoder_parameters()),
+               "decoder": [p for p in model.decoder_parameters() if id(p) not in field_ids], "fields": fields}
+    groups = [{"params": [p for p in members[name] if p.requires_grad], "lr": rate, "base_lr": rate, "name": name}
+              for name, rate in rates.items()]
+    return torch.optim.AdamW([g for g in groups if g["params"]], weight_decay=optim["weight_decay"])
 
 
 def learning_rate_factor(step: int, halve_every: int) -> float:
