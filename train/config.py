@@ -82,12 +82,13 @@ class ConfigError(ValueError):
     pass
 
 
-def _flatten(tree: dict, prefix: str = "") -> dict:
+def flatten(tree: dict, prefix: str = "") -> dict:
+    """Nested tables → dotted keys (as `curate.config.flatten`; the trainer may not import curate's config)."""
     out = {}
     for key, value in tree.items():
         name = f"{prefix}{key}"
         if isinstance(value, dict):
-            out.update(_flatten(value, name + "."))
+            out.update(flatten(value, name + "."))
         else:
             out[name] = value
     return out
@@ -113,7 +114,7 @@ def _check_type(key: str, value, default):
 
 
 def _set(tree: dict, key: str, value) -> None:
-    known = _flatten(DEFAULTS)
+    known = flatten(DEFAULTS)
     if key not in known:
         raise ConfigError(f"unknown key {key!r}; allowed: {', '.join(sorted(known))}")
     node = tree
@@ -128,7 +129,7 @@ def parse_value(key: str, text: str):
     try:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
-        default = _flatten(DEFAULTS).get(key)
+        default = flatten(DEFAULTS).get(key)
         if isinstance(default, list):
             return [part for part in text.split(",") if part]
         return text
@@ -139,7 +140,7 @@ def load(path: str | None = None, sets: list[str] = ()) -> dict:
     cfg = copy.deepcopy(DEFAULTS)
     if path:
         with open(path, "rb") as f:
-            for key, value in _flatten(tomllib.load(f)).items():
+            for key, value in flatten(tomllib.load(f)).items():
                 _set(cfg, key, value)
     for item in sets:
         if "=" not in item:
@@ -159,7 +160,3 @@ def check(cfg: dict) -> None:
         raise ConfigError(f"model.tokens={tokens!r}: expected [low, high] with 0 < low ≤ high")
     if cfg["stage"] == 2 and not cfg["init_from"]:
         raise ConfigError("stage=2 needs init_from (a Stage-1 checkpoint) to start from")
-
-
-def flatten(cfg: dict) -> dict:
-    return _flatten(cfg)
