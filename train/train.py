@@ -126,8 +126,10 @@ def _resume_differences(saved: dict, cfg: dict) -> list[str]:
 
 
 def compute_loss(model, batch: dict, cfg: dict, step: int, rank: int, num_tokens: int):
+    """The model under autocast (bf16 on CUDA), the losses in float32 outside it."""
     device = batch["rgb"].device
-    out = model(batch["rgb"], num_tokens)
+    with autocast(cfg, device):
+        out = model(batch["rgb"], num_tokens)
     generator = torch.Generator(device=device)
     generator.manual_seed(int(np.random.default_rng([cfg["seed"], step, rank, 13]).integers(2**62)))
     weights = {t: cfg["loss"][t] for t in ("synthetic", "sfm", "lidar")}
@@ -192,8 +194,7 @@ def train(cfg: dict, out_dir: str) -> dict:
             factor = learning_rate_factor(step, cfg["optim"]["halve_every"])
             for group in optimizer.param_groups:
                 group["lr"] = group["base_lr"] * factor
-            with autocast(cfg, device):
-                loss, logged = compute_loss(model, batch, cfg, step, rank, tokens_for_step(cfg, step))
+            loss, logged = compute_loss(model, batch, cfg, step, rank, tokens_for_step(cfg, step))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg["optim"]["grad_clip"])

@@ -138,3 +138,12 @@ def test_ddp_under_torchrun_on_cpu(corpus, tmp_path):
     assert state["step"] == 3 and not any(k.startswith("module.") for k in state["model"])
     summary = json.loads(run.stdout.strip().splitlines()[-1])
     assert summary["step"] == 3
+
+
+def test_bf16_autocast_steps(corpus, tmp_path):
+    """The mixed-precision path (bf16 autocast on the model, float32 losses) trains, on the CPU here."""
+    out = tmp_path / "bf16"
+    assert train_main(["--config", STAGE1, "--out", str(out), *_sets(
+        f"data.runs={corpus / 'train'}", "max_steps=2", "log_every=1", "data.workers=0", "precision=bf16")]) == 0
+    log = [json.loads(line) for line in open(out / "log.jsonl")]
+    assert [r["step"] for r in log] == [1, 2] and all(torch.isfinite(torch.tensor(r["loss"])) for r in log)
