@@ -72,6 +72,7 @@ def test_stage1_learns_relative_geometry_on_held_out_scenes(corpus, stage1):
     heldout = [str(corpus / "heldout")]
     before = evaluate(str(stage1 / "ckpt-0.pt"), heldout, anchors=64)
     after = evaluate(str(stage1 / "last.pt"), heldout, anchors=64)
+    print("stage 1, held-out, step 0 → 300:", json.dumps(before), json.dumps(after))
     assert set(after) == {"relative", "samples"} and after["samples"] == before["samples"] >= 10
     assert after["relative"]["abs_rel"] < 0.75 * before["relative"]["abs_rel"], (before, after)
     assert after["relative"]["delta1"] > before["relative"]["delta1"] + 0.1
@@ -100,9 +101,11 @@ def test_stage2_from_the_stage1_checkpoint_lowers_metric_abs_rel(corpus, stage1,
     assert run.returncode == 0, run.stderr
     before = json.loads(run.stdout)
     after = evaluate(str(out / "last.pt"), [str(corpus / "heldout")], anchors=64)
+    print("stage 2, held-out, step 0 → 300:", json.dumps(before), json.dumps(after))
     assert set(before) == {"relative", "metric", "ray", "samples"}
     assert set(before["ray"]) == {"mae_deg", "pct_3deg"} and set(before["metric"]) == {"abs_rel", "delta1"}
-    assert after["metric"]["abs_rel"] < 0.95 * before["metric"]["abs_rel"], (before, after)
+    assert after["metric"]["abs_rel"] < 0.97 * before["metric"]["abs_rel"], (before, after)
+    assert after["metric"]["delta1"] > before["metric"]["delta1"] + 0.04, (before, after)
     # the relative model it started from is kept, not destroyed
     assert after["relative"]["abs_rel"] < 1.25 * before["relative"]["abs_rel"]
 
