@@ -57,6 +57,7 @@ DEFAULTS: dict = {
         "local_align_resolutions": [24, 12, 6],
         "local_patches": [16, 256, 4096],
         "local_min_points": 32,
+        "local_density_offsets": 64,  # MoGe-2's anchor sampling ∝ 1/local density (K offsets); 0 = uniform
         "trunc": 1.0,
         "align_anchors": 64,      # anchors tried per alignment (two rounds, see train.align); 0 = all (exact)
         "gamma_metric": 1.0,

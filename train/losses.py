@@ -55,9 +55,28 @@ def global_loss(pred, gt, valid, align_resolution: int = 48, trunc: float = 1.0,
 # -------------------------------------------------------------------------------------------------- local
 
 
-def _anchors(valid: torch.Tensor, count: int, generator: torch.Generator | None) -> torch.Tensor:
-    """B×count flat pixel indices drawn uniformly (with replacement) among each image's valid pixels."""
-    probs = valid.reshape(valid.shape[0], -1).float()
+def _anchors(g, valid, focal, level: int, count: int, density_offsets: int, generator) -> torch.Tensor:
+    """B×count flat pixel indices of patch anchors, drawn with replacement among each image's valid pixels.
+
+    With ``density_offsets`` = K > 0 (MoGe-2), pixel p is drawn with probability ∝ 1 / (its valid neighbours
+    within r3d(p) among K random window offsets, shared by the image's pixels), so that large flat regions do not
+    take every patch; K = 0 draws uniformly."""
+    b, h, w = valid.shape
+    probs = valid.float()
+    if density_offsets > 0:
+        radius_px, r3d = patch_radius(h, w, focal[:, None, None], level, g[..., 2])
+        offsets = torch.randint(-radius_px, radius_px + 1, (density_offsets, 2), generator=generator,
+                                device=generator.device if generator is not None else valid.device)
+        rows = torch.arange(h, device=valid.device)[:, None]
+        cols = torch.arange(w, device=valid.device)[None, :]
+        neighbours = torch.zeros_like(probs)
+        for dy, dx in offsets.to(valid.device).tolist():
+            r, c = (rows + dy).clamp(0, h - 1), (cols + dx).clamp(0, w - 1)
+            inside = (rows + dy >= 0) & (rows + dy < h) & (cols + dx >= 0) & (cols + dx < w)
+            near = (g[:, r, c] - g).norm(dim=-1) <= r3d
+            neighbours += inside & valid[:, r, c] & near
+        probs = probs / neighbours.clamp_min(1)
+    probs = probs.reshape(b, -1)
     probs = torch.where(probs.sum(1, keepdim=True) > 0, probs, torch.ones_like(probs))
     return torch.multinomial(probs, count, replacement=True, generator=generator)
 
@@ -70,18 +89,18 @@ def patch_radius(height: int, width: int, focal: torch.Tensor, level: int, z: to
 
 def local_loss(pred, gt, valid, intrinsics, global_scale, level: int, align_resolution: int, num_patches: int,
                trunc: float = 1.0, min_points: int = 32, generator: torch.Generator | None = None,
-               anchors: int = 0):
+               anchors: int = 0, density_offsets: int = 0):
     """Spherical patches at scale α = 1/level: around an anchor p_j, the valid pixels within the
     (2·r2d + 1)² window (r2d = ⌈(0.5/level)·√(W²+H²)⌉) whose GT points lie within r_j = α·z_j·√(W²+H²)/(2f)
-    of p_j. Each patch is aligned by scale + xyz shift on an ``align_resolution``² sample (uniform weights
-    1/r_j, truncation at an error of r_j); a patch with fewer than ``min_points`` points, s ≤ 0, or a scale off
-    the global one by 10× or more is dropped. Loss per patch: mean over its window × 3 of |s·p̂ + t − p| /
-    max(z, 0.1·harmonic-mean z); per image: sum over patches / ``num_patches``."""
+    of p_j (anchors: `_anchors`). Each patch is aligned by scale + xyz shift on an ``align_resolution``² sample
+    (uniform weights 1/r_j, truncation at an error of r_j); a patch with fewer than ``min_points`` points,
+    s ≤ 0, or a scale off the global one by 10× or more is dropped. Loss per patch: mean over its window × 3 of
+    |s·p̂ + t − p| / max(z, 0.1·harmonic-mean z); per image: sum over patches / ``num_patches``."""
     b, h, w = valid.shape
     device = pred.device
     g = _zero_invalid(gt, valid)
     focal = focal_normalised(intrinsics, h, w)
-    anchor = _anchors(valid, num_patches, generator)  # B×N
+    anchor = _anchors(g, valid, focal, level, num_patches, density_offsets, generator)  # B×N
     g_anchor = gather_pixels(g, anchor)  # B×N×3
     radius_px, r3d = patch_radius(h, w, focal[:, None], level, g_anchor[..., 2])
     ay, ax = anchor // w, anchor % w
@@ -240,7 +259,8 @@ def relative_losses(out: dict, batch: dict, weights: dict, cfg: dict, generator=
                                                   cfg["local_patches"], strict=True):
         if used[name]:
             terms[name] = local_loss(pred, gt, valid, batch["intrinsics"], scale, level, resolution, patches,
-                                     cfg["trunc"], cfg["local_min_points"], generator, cfg["align_anchors"])
+                                     cfg["trunc"], cfg["local_min_points"], generator, cfg["align_anchors"],
+                                     cfg["local_density_offsets"])
     if used["normal"]:
         terms["normal"] = normal_loss(pred, gt, valid)
     if used["edge"]:

@@ -139,7 +139,10 @@ def compute_loss(model, batch: dict, cfg: dict, step: int, rank: int, num_tokens
         terms.update(metric_losses(out, batch))
         gammas = {t: cfg["loss"][f"gamma_{t}"] for t in ("metric", "scalefield", "ray", "delta")}
     loss, logged = total_loss(terms, gammas)
-    if cfg["stage"] == 2:  # keep every head in the graph, so DDP sees all gradients even without metric samples
+    # Keep every trained head in the graph, so that DDP sees all gradients even for a batch whose label types
+    # switch a term off (a LiDAR-only batch has no mask loss; one without metric samples no Stage-2 terms).
+    loss = loss + 0.0 * out["mask"].sum()
+    if cfg["stage"] == 2:
         loss = loss + 0.0 * (out["scale"].sum() + out["delta"].sum())
     return loss, logged
 

@@ -195,3 +195,20 @@ def test_ray_correction_is_stable_along_the_reference_axes(ray):
         assert out.norm().item() == pytest.approx(2.0)
         expected = math.degrees(math.atan(0.1 * torch.tanh(d).norm().item()))
         assert _angle_deg(out, p).item() == pytest.approx(expected, abs=1e-6)
+
+
+def test_anchors_favour_sparse_regions_as_moge2():
+    """Left half a smooth plane (many 3-D neighbours within r), right half a rough scatter of depths (few): the
+    density-weighted draw puts most anchors on the right; the uniform draw about half."""
+    k = torch.tensor([[[40.0, 0, 31.5], [0, 40.0, 23.5], [0, 0, 1]]])
+    depth = torch.full((1, 48, 64), 2.0)
+    depth[..., 32:] += torch.rand(1, 48, 32, generator=torch.Generator().manual_seed(0)) * 3
+    gt = depth_to_points(depth, k)
+    valid = torch.ones(1, 48, 64, dtype=torch.bool)
+    focal = focal_normalised(k, 48, 64)
+    right = {}
+    for offsets in (0, 64):
+        anchors = L._anchors(gt, valid, focal, 16, 4000, offsets, torch.Generator().manual_seed(1))
+        right[offsets] = float(((anchors % 64) >= 32).float().mean())
+    assert abs(right[0] - 0.5) < 0.05
+    assert right[64] > 0.75
