@@ -221,7 +221,7 @@ def train(cfg: dict, out_dir: str) -> dict:
                 log.flush()
                 print(" ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in record.items()),
                       file=sys.stderr)
-            out_of_time = cfg["max_minutes"] > 0 and time.perf_counter() - began > 60 * cfg["max_minutes"]
+            out_of_time = _out_of_time(cfg, began, world, device)
             if is_main and (step % cfg["ckpt_every"] == 0 or step == cfg["max_steps"] or out_of_time):
                 path = os.path.join(out_dir, f"ckpt-{step}.pt")
                 save_checkpoint(path, model, optimizer, step, stream_state, cfg)
@@ -242,6 +242,16 @@ def train(cfg: dict, out_dir: str) -> dict:
     if world > 1:
         dist.destroy_process_group()
     return summary
+
+
+def _out_of_time(cfg: dict, began: float, world: int, device: torch.device) -> bool:
+    """Past ``max_minutes``: decided by rank 0's clock for every rank, so that all ranks stop at the same step."""
+    if cfg["max_minutes"] <= 0:
+        return False
+    late = torch.tensor([time.perf_counter() - began > 60 * cfg["max_minutes"]], dtype=torch.int32, device=device)
+    if world > 1:
+        dist.broadcast(late, src=0)
+    return bool(late.item())
 
 
 def _rates(stats: dict) -> dict:

@@ -150,3 +150,15 @@ def test_bf16_autocast_steps(corpus, tmp_path):
         f"data.runs={corpus / 'train'}", "max_steps=2", "log_every=1", "data.workers=0", "precision=bf16")]) == 0
     log = [json.loads(line) for line in open(out / "log.jsonl")]
     assert [r["step"] for r in log] == [1, 2] and all(torch.isfinite(torch.tensor(r["loss"])) for r in log)
+
+
+def test_ddp_ranks_stop_together_on_max_minutes(corpus, tmp_path):
+    """A time limit is rank 0's decision for all ranks (a rank that stopped alone would hang the others)."""
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
+    run = subprocess.run([*torchrun, "-m", "train", "--config", STAGE1, "--out", str(tmp_path / "ddp"),
+                          *_sets(f"data.runs={corpus / 'train'}", "max_steps=1000", "max_minutes=0.0001",
+                                 "data.workers=0", "device=cpu")],
+                         capture_output=True, text=True, cwd=REPO, timeout=180,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert torch.load(tmp_path / "ddp" / "last.pt", weights_only=True)["step"] == 1
