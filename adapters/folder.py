@@ -25,6 +25,7 @@ Units are consecutive chunks of ``samples_per_unit`` sample folders in sorted or
 from __future__ import annotations
 
 import json
+import os
 import posixpath
 import re
 from collections.abc import Iterator
@@ -33,7 +34,16 @@ import numpy as np
 
 from adapters import _io
 from adapters._common import png_u16_depth
-from curate.codecs import CodecError, decode_depth_exr, decode_depth_moge, decode_rgb, png_text
+from curate.codecs import (
+    CodecError,
+    decode_depth_exr,
+    decode_depth_moge,
+    decode_rgb,
+    encode_depth_exr,
+    encode_json,
+    encode_rgb,
+    png_text,
+)
 from curate.sample import DOMAINS, LABEL_TYPES, FrameError, Sample
 
 NAME = "folder"
@@ -169,3 +179,16 @@ def _sample(root: str, rel: str, key: str, moge: bool, options: dict) -> Sample:
         cam_to_world=pose, gravity=gravity,
         lineage={**_lineage(meta), "folder": rel, "image": image_path, "adapter": f"{NAME} v{VERSION}"},
     )
+
+
+def write_sample(folder: str, rgb, depth, meta: dict) -> None:
+    """Write one sample folder that this adapter reads back: ``image.png`` (lossless), ``depth.exr`` (float32
+    planar depth, NaN unknown, +inf sky) and ``meta.json`` (``meta`` as given: intrinsics in pixels, label type,
+    metric, pose, …; numpy arrays become lists)."""
+    os.makedirs(folder, exist_ok=True)
+    with open(os.path.join(folder, "image.png"), "wb") as f:
+        f.write(encode_rgb(rgb, "png"))
+    with open(os.path.join(folder, "depth.exr"), "wb") as f:
+        f.write(encode_depth_exr(depth, "float32"))
+    with open(os.path.join(folder, "meta.json"), "wb") as f:
+        f.write(encode_json(meta))

@@ -7,10 +7,9 @@ stored, exactly) and ``meta.json`` (intrinsics in pixels, label type, metric, po
 
 from __future__ import annotations
 
-import json
 import os
 
-from curate.codecs import encode_depth_exr, encode_rgb
+from adapters.folder import write_sample
 from curate.store import Store
 from sharding.format import decode_sample, iter_shard_members
 
@@ -37,16 +36,8 @@ def export(run_dir: str, out: str, fmt: str = "folder") -> int:
 
 
 def _write(sample, folder: str) -> None:
-    os.makedirs(folder, exist_ok=True)
-    with open(os.path.join(folder, "image.png"), "wb") as f:
-        f.write(encode_rgb(sample.rgb, "png"))
-    with open(os.path.join(folder, "depth.exr"), "wb") as f:
-        f.write(encode_depth_exr(sample.depth, "float32"))
-    meta = {
-        "intrinsics": sample.intrinsics.tolist(), "label_type": sample.label_type, "metric": bool(sample.metric),
-        "cam_to_world": None if sample.cam_to_world is None else sample.cam_to_world.tolist(),
-        "gravity": None if sample.gravity is None else sample.gravity.tolist(),
+    write_sample(folder, sample.rgb, sample.depth, {
+        "intrinsics": sample.intrinsics, "label_type": sample.label_type, "metric": bool(sample.metric),
+        "cam_to_world": sample.cam_to_world, "gravity": sample.gravity,
         "domain": sample.domain, "scene": sample.scene, "lineage": sample.lineage,
-    }
-    with open(os.path.join(folder, "meta.json"), "w") as f:
-        json.dump(meta, f, indent=1, sort_keys=True)
+    })

@@ -29,8 +29,8 @@ from collections import Counter
 
 import numpy as np
 
+from adapters.folder import write_sample
 from curate import blender_script as B
-from curate.codecs import encode_depth_exr, encode_json, encode_rgb
 from curate.geometry import make_intrinsics
 from curate.store import write_json
 
@@ -253,12 +253,6 @@ def convert_view(exr: str, record: dict, view: dict, scene: dict, job: dict, out
     pose = camera_to_world(record["matrix_world"], scale)
     k = intrinsics_of(record["lens_mm"], record["sensor_width"], job["width"], job["height"])
     rel = os.path.join(view["variant"], scene["name"], record["trajectory"], f"{view['slot']:05d}")
-    folder = os.path.join(out, rel)
-    os.makedirs(folder, exist_ok=True)
-    with open(os.path.join(folder, "image.png"), "wb") as f:
-        f.write(encode_rgb(linear_to_srgb8(rgb), "png"))
-    with open(os.path.join(folder, "depth.exr"), "wb") as f:
-        f.write(encode_depth_exr(depth, "float32"))
     meta = {
         "intrinsics": k, "cam_to_world": pose, "gravity": pose[:3, :3].T @ np.array([0.0, 0.0, -1.0]),
         "label_type": "synthetic", "metric": True, "domain": scene["domain"], "scene": scene["name"],
@@ -268,8 +262,7 @@ def convert_view(exr: str, record: dict, view: dict, scene: dict, job: dict, out
                     "fx_norm_requested": view["fx_norm"], "variant": view["variant"], "seed": job["seed"],
                     "samples": job["samples"], "view": view["id"]},
     }
-    with open(os.path.join(folder, "meta.json"), "wb") as f:
-        f.write(encode_json(meta))
+    write_sample(os.path.join(out, rel), linear_to_srgb8(rgb), depth, meta)
     return rel
 
 
