@@ -16,16 +16,14 @@ from sharding.torch_stream import TorchStream
 from train.ops import depth_to_points
 
 
-def make_stream(cfg: dict, rank: int = 0, world: int = 1, augment: bool = True, batch_size: int | None = None,
-                runs: list[str] | None = None) -> TorchStream:
+def make_stream(cfg: dict, rank: int = 0, world: int = 1) -> TorchStream:
+    """This rank's training stream: the configured runs and mix, augmented to the fixed training size."""
     data = cfg["data"]
-    aug = None
-    if augment:
-        aug = Augment(out_width=data["width"], out_height=data["height"], fov_scale=tuple(data["fov_scale"]),
+    augment = Augment(out_width=data["width"], out_height=data["height"], fov_scale=tuple(data["fov_scale"]),
                       aspect_jitter=tuple(data["aspect_jitter"]), colour=data["colour"], blur_prob=data["blur_prob"],
                       jpeg_prob=data["jpeg_prob"])
-    stream = Stream(runs or data["runs"], by=data["by"], weights=data["weights"] or None, seed=cfg["seed"],
-                    batch_size=batch_size or data["batch_size"], rank=rank, world=world, augment=aug)
+    stream = Stream(data["runs"], by=data["by"], weights=data["weights"] or None, seed=cfg["seed"],
+                    batch_size=data["batch_size"], rank=rank, world=world, augment=augment)
     return TorchStream(stream)
 
 

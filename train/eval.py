@@ -24,10 +24,10 @@ import sys
 import numpy as np
 import torch
 
-from sharding.stream import StreamError
+from sharding.stream import Stream, StreamError
 from sharding.torch_stream import collate
 from train.align import align_depth_affine
-from train.data import make_stream, to_device
+from train.data import to_device
 from train.ops import angle_between, gather_pixels, masked_nearest_pick, rays_from_intrinsics
 from train.train import build_model, load_checkpoint
 
@@ -68,7 +68,7 @@ def evaluate(checkpoint: str, runs: list[str], limit: int | None = None, tokens:
                        ("cpu" if device == "auto" else device))
     model.to(dev).eval()
     stage2 = state["stage"] == 2
-    stream = make_stream({**cfg, "seed": 0}, augment=False, batch_size=1, runs=runs).stream
+    stream = Stream(runs)  # read row by row: the training mix (data.by, data.weights) does not apply
     total = len(stream.catalogue)
     rows = np.unique(np.linspace(0, total - 1, min(limit or total, total)).round().astype(np.int64))
     sums = {"relative": [0.0, 0.0, 0], "metric": [0.0, 0.0, 0], "ray": [0.0, 0.0, 0]}

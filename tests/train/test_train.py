@@ -162,3 +162,11 @@ def test_ddp_ranks_stop_together_on_max_minutes(corpus, tmp_path):
                          env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert run.returncode == 0, run.stderr[-3000:]
     assert torch.load(tmp_path / "ddp" / "last.pt", weights_only=True)["step"] == 1
+
+
+def test_eval_ignores_the_training_mix(corpus, stage1, tmp_path):
+    """A checkpoint trained on a weighted mix of two runs evaluates on any one run (eval reads row by row)."""
+    state = torch.load(stage1 / "last.pt", weights_only=True)
+    state["config"]["data"].update(runs=[str(corpus / "train"), str(corpus / "heldout")], weights=[0.7, 0.3])
+    torch.save(state, tmp_path / "mixed.pt")
+    assert evaluate(str(tmp_path / "mixed.pt"), [str(corpus / "heldout")], limit=2, anchors=16)["samples"] == 2
