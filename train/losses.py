@@ -29,6 +29,18 @@ def _zero_invalid(gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return torch.where(valid[..., None], gt, 0.0)
 
 
+def _inverse_depth(g: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """B×H×W weights 1/max(z, 1e-5) on valid pixels, 0 elsewhere (``g`` with invalid entries zeroed)."""
+    return valid / g[..., 2].clamp_min(1e-5)
+
+
+def _clamped_inverse_depth(g: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """`_inverse_depth` capped at 10× its mean over each image's valid pixels (MoGe's full-resolution weights)."""
+    weight = _inverse_depth(g, valid)
+    mean_weight = weight.sum((1, 2)) / valid.sum((1, 2)).clamp_min(1)
+    return torch.minimum(weight, 10 * mean_weight[:, None, None])
+
+
 # ------------------------------------------------------------------------------------------------- global
 
 
@@ -44,9 +56,7 @@ def global_loss(pred, gt, valid, align_resolution: int = 48, trunc: float = 1.0,
     p_lr, g_lr = gather_pixels(pred, index), gather_pixels(g, index)
     w = lr_valid / g_lr[..., 2].clamp_min(0.01)
     scale, shift = align_points_scale_z_shift(p_lr.float(), g_lr.float(), w.float(), trunc, anchors)
-    weight = valid / g[..., 2].clamp_min(1e-5)
-    mean_weight = weight.sum((1, 2)) / valid.sum((1, 2)).clamp_min(1)
-    weight = torch.minimum(weight, 10 * mean_weight[:, None, None]) * (scale > 0)[:, None, None]
+    weight = _clamped_inverse_depth(g, valid) * (scale > 0)[:, None, None]
     aligned = scale[:, None, None, None] * pred + shift[:, None, None, :]
     loss = ((aligned - g).abs() * weight[..., None]).reshape(b, -1).mean(1)
     return loss, scale.detach(), shift.detach()
@@ -205,9 +215,7 @@ def metric_loss(metric_points, gt, valid):
     mean runs over all H×W×3 entries)."""
     b = gt.shape[0]
     g = _zero_invalid(gt, valid)
-    weight = valid / g[..., 2].clamp_min(1e-5)
-    mean_weight = weight.sum((1, 2)) / valid.sum((1, 2)).clamp_min(1)
-    weight = torch.minimum(weight, 10 * mean_weight[:, None, None])
+    weight = _clamped_inverse_depth(g, valid)
     return ((metric_points - g).abs() * weight[..., None]).reshape(b, -1).mean(1)
 
 
@@ -216,7 +224,7 @@ def scalefield_loss(scale, points_corrected, gt, valid, clamp=(0.05, 20.0), beta
     g = _zero_invalid(gt, valid)
     target = scale_target(points_corrected, g).clamp(*clamp)
     penalty = smooth_l1(torch.log(scale.clamp_min(1e-12)) - torch.log(target), beta)
-    return _weighted_mean(penalty, valid / g[..., 2].clamp_min(1e-5))
+    return _weighted_mean(penalty, _inverse_depth(g, valid))
 
 
 def ray_loss(metric_points, gt, valid, clamp=(0.05 * DEG, 30 * DEG), beta: float = 3 * DEG):
@@ -225,14 +233,14 @@ def ray_loss(metric_points, gt, valid, clamp=(0.05 * DEG, 30 * DEG), beta: float
     g = _zero_invalid(gt, valid)
     angle = angle_between(metric_points, torch.where(valid[..., None], g, 1.0)).clamp(*clamp)
     floor = smooth_l1(torch.tensor(clamp[0]), beta)
-    return _weighted_mean(smooth_l1(angle, beta) - floor, valid / g[..., 2].clamp_min(1e-5))
+    return _weighted_mean(smooth_l1(angle, beta) - floor, _inverse_depth(g, valid))
 
 
 def delta_loss(delta_raw, gt, valid, q: float = 2.0):
     """⟨|tanh Δ₁|^q + |tanh Δ₂|^q⟩ with 1/z weights: keeps the ray correction small unless supervised."""
     g = _zero_invalid(gt, valid)
     magnitude = (torch.tanh(delta_raw).abs() ** q).sum(-1)
-    return _weighted_mean(magnitude, valid / g[..., 2].clamp_min(1e-5))
+    return _weighted_mean(magnitude, _inverse_depth(g, valid))
 
 
 # ------------------------------------------------------------------------------------------ combination
