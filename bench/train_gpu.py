@@ -1,7 +1,9 @@
 """Both training stages for a few minutes on synthetic shards, then the eval JSON: the GPU check.
 
-    python bench/train_gpu.py                         # ViT-S, 3 + 2 minutes, on the GPU
-    python bench/train_gpu.py --size base --stage1-minutes 5 --stage2-minutes 3
+    python bench/train_gpu.py                         # ViT-S/16 (DINOv3), 3 + 2 minutes, bf16 with fp32 heads
+    python bench/train_gpu.py --size large --stage1-minutes 5 --stage2-minutes 3 \
+        --pretrained dinov3_vitl16_pretrain_lvd1689m-8aa4cbdd.pth     # the paper's encoder, its official weights
+    python bench/train_gpu.py --encoder dinov2 --size large           # MoGe's DINOv2 ViT-L/14
     python bench/train_gpu.py --smoke                 # a tiny CPU run of the same script (minutes), to check it
 
 Makes two synthetic runs with the real pipeline (training scenes, held-out scenes of another seed), trains
@@ -54,6 +56,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default=os.path.join(REPO, "runs", "gpu-check"))
     parser.add_argument("--size", default="small", choices=("tiny", "small", "base", "large"))
+    parser.add_argument("--encoder", default="dinov3", choices=("dinov3", "dinov2"))
+    parser.add_argument("--registers", type=int, default=0, choices=(0, 4), help="DINOv2 register tokens")
+    parser.add_argument("--pretrained", default="", help="the official encoder state dict (loaded strictly)")
     parser.add_argument("--stage1-minutes", type=float, default=3.0)
     parser.add_argument("--stage2-minutes", type=float, default=2.0)
     parser.add_argument("--batch-size", type=int, default=16)
@@ -62,15 +67,18 @@ def main() -> None:
     args = parser.parse_args()
 
     train_run, heldout = os.path.join(args.out, "data-train"), os.path.join(args.out, "data-heldout")
-    if args.smoke:
-        resolution, scenes, width, height, tokens, size = "128x96", 24, 64, 48, "[24,24]", "tiny"
+    if args.smoke:  # the README's CPU recipe
+        resolution, scenes, width, height, tokens, size = "128x96", 24, 64, 48, "[12,12]", "tiny"
         extra = ["loss.global_align_resolution=16", "loss.local_align_resolutions=[8,6,4]",
                  "loss.local_patches=[4,16,32]", "loss.local_min_points=16", "loss.align_anchors=16",
-                 "model.eval_tokens=48"]
+                 "model.eval_tokens=48", "optim.encoder_freeze_steps=0", "optim.encoder_ramp_steps=0",
+                 "optim.ema=0.99"]
         limit, anchors, batch = 8, 64, 4
-    else:
-        resolution, scenes, width, height, tokens, size = "640x480", 240, 512, 384, "[1200,2500]", args.size
-        extra, limit, anchors, batch = [], 64, 0, args.batch_size
+    else:  # the configs' GPU settings: 960×720 crops (≥ the 2500-token grid), MoGe's warm-up, EMA and token schedule
+        resolution, scenes, width, height, tokens, size = "1024x768", 240, 960, 720, "[1200,2500]", args.size
+        extra, limit, anchors, batch = ["model.low_token_steps=0"], 64, 0, args.batch_size
+    extra += [f"model.encoder={args.encoder}", f"model.registers={args.registers}"]
+    pretrained = [f"model.pretrained={os.path.abspath(args.pretrained)}"] if args.pretrained else []
     began = time.time()
     make_run(train_run, resolution, scenes, 0, args.workers)
     make_run(heldout, resolution, max(8, scenes // 8), 99, args.workers)
@@ -80,9 +88,10 @@ def main() -> None:
               f"data.batch_size={batch}", f"data.workers={args.workers}", f"model.tokens={tokens}",
               "max_steps=1000000", "log_every=20", "ckpt_every=1000000", *extra]
     s1, s2 = os.path.join(args.out, "stage1"), os.path.join(args.out, "stage2")
-    report = {"device": "cuda" if not args.smoke else "cpu", "size": size, "batch_size": batch}
-    report["stage1"] = train(1, s1, [*common, f"max_minutes={args.stage1_minutes}", "optim.lr_encoder=1e-4",
-                                     "optim.lr_decoder=5e-4"])
+    report = {"device": "cuda" if not args.smoke else "cpu", "encoder": args.encoder, "size": size,
+              "batch_size": batch, "precision": "bf16 autocast, fp32 heads" if not args.smoke else "fp32"}
+    report["stage1"] = train(1, s1, [*common, *pretrained, f"max_minutes={args.stage1_minutes}",
+                                     "optim.lr_encoder=1e-4", "optim.lr_decoder=5e-4"])
     report["stage2"] = train(2, s2, [*common, f"max_minutes={args.stage2_minutes}",
                                      f"init_from={os.path.join(s1, 'last.pt')}", "optim.lr_encoder=1e-5",
                                      "optim.lr_decoder=1e-4", "optim.lr_fields=1e-3"])

@@ -1,6 +1,12 @@
 """Robust alignment as MoGe solves it (``moge/utils/alignment.py``): an exact 1-D truncated-L1 solver, and the
-"anchor" trick for the shifts (an optimal L1 fit zeroes at least one residual per free parameter, so trying
-every point as the one that fits exactly and keeping the best is exact).
+"anchor" trick for the shifts: the shift is fixed by making one point (the anchor) fit exactly, the scale is
+then a 1-D problem, and the best anchor over all points is kept.
+
+For the z-shift alone (one free shift) this is exact: an optimal L1 fit zeroes at least one residual per free
+parameter, so some point fits exactly in z. For the xyz shift it is not: one anchor is made to fit on all three
+axes at once, whereas the per-axis optimum may zero a different point's residual on each axis — MoGe's
+``align_points_scale_xyz_shift`` makes the same restriction, and we keep it; measured against the per-axis
+optimum it lands 0.06–2.2 % above it in objective.
 
 Shapes: leading batch dimensions broadcast; points are …×n×3, weights …×n (0 = not used).
 """
@@ -156,7 +162,9 @@ def align_points_scale_z_shift(points, target, w, trunc: float | None = None, an
 
 
 def align_points_scale_xyz_shift(points, target, w, trunc: float | None = None, anchors: int = 0):
-    """(s, t) minimising Σ_k Σ_xyz ρ(w_k·|s·P_k + t − G_k|) with a free 3-D shift: the local patches' alignment."""
+    """(s, t) for Σ_k Σ_xyz ρ(w_k·|s·P_k + t − G_k|) with a free 3-D shift: the local patches' alignment. As
+    MoGe's, the shift makes one anchor point fit on all three axes (t = G_a − s·P_a), so this is the optimum over
+    such shifts, not the per-axis optimum (0.06–2.2 % above it in objective; see the module docstring)."""
     return _align(points, target, w, trunc, (1.0, 1.0, 1.0), anchors)
 
 

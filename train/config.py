@@ -10,6 +10,8 @@ from __future__ import annotations
 import copy
 import tomllib
 
+from train.model import token_grid
+
 LABEL_TERMS = ("global", "patch4", "patch16", "patch64", "normal", "edge", "mask")
 
 DEFAULTS: dict = {
@@ -28,27 +30,44 @@ DEFAULTS: dict = {
         "by": "run",              # run | source | focal (focal uses each run's weights.parquet)
         "batch_size": 8,
         "workers": 4,
-        "width": 512,
-        "height": 384,
+        # The training image the model sees; at least as large as the token grid it is resized to (checked):
+        # 960×720 holds 2500 tokens at 4:3 for 16-px (DINOv3) and 14-px (DINOv2) patches, within MoGe's area
+        # range of 0.25–1 Mpx.
+        "width": 960,
+        "height": 720,
         "fov_scale": [0.6, 1.0],
+        # The crop keeps the principal point at its centre (MoGe's crops keep it centred: the uv map the
+        # decoder reads, the z-shift recovery and the ray field all take it there); true = anywhere.
+        "random_crop_position": False,
         "aspect_jitter": [0.9, 1.1],
         "colour": 0.2,
         "blur_prob": 0.1,
         "jpeg_prob": 0.1,
     },
     "model": {
-        "size": "large",          # tiny | small | base | large (ViT-Ti/S/B/L, patch 14)
+        "encoder": "dinov3",      # dinov3 (the paper's: patch 16, RoPE, storage tokens) | dinov2 (MoGe's: patch 14)
+        "size": "large",          # tiny | small | base | large (ViT-Ti/S/B/L; tiny has no official weights)
+        "registers": 0,           # DINOv2 register tokens: 0, or 4 for the dinov2_vit*14_reg checkpoints
         "decoder": "",            # decoder widths by size name; empty = as the encoder
-        "pretrained": "",         # a local timm / DINOv2 state dict (.pth), loaded by parameter name
+        "hidden_ratio": 2,        # residual blocks' hidden width / stage width (MoGe-1: 2)
+        "pretrained": "",         # the official DINOv2 / DINOv3 state dict (.pth), loaded strictly by name
         "tokens": [1200, 2500],   # token budget drawn per step in this range (shared by all ranks)
+        "low_token_steps": 50000,  # steps trained at the lowest token count first (MoGe's
+                                   # low_resolution_training_steps); 0 = draw from the range from the start
         "eval_tokens": 2500,
         "delta_max": 0.1,         # bound on each tangent offset of the ray correction
+        "scale": "field",         # field (pixel-wise ŝ, the paper) | global (one ŝ per image, the ablation)
+        "recover_shift": True,    # Stage 2 calibrates the relative map after MoGe's z-shift recovery
     },
     "optim": {
         "lr_encoder": 1e-5,
         "lr_decoder": 1e-4,
         "lr_fields": 0.0,         # the Stage-2 scale and ray heads; 0 = lr_decoder
         "halve_every": 20000,     # both learning rates halve every this many steps
+        "encoder_freeze_steps": 1000,  # the encoder's rate is 0 for this many steps (MoGe) …
+        "encoder_ramp_steps": 1000,    # … then ramps linearly to full over this many
+        "ema": 0.999,             # decay of the weights' exponential moving average (MoGe); 0 = off. Saved in
+                                  # checkpoints; eval and a Stage-2 init_from use it
         "weight_decay": 0.01,
         "grad_clip": 1.0,
     },
@@ -59,6 +78,8 @@ DEFAULTS: dict = {
         "local_min_points": 32,
         "local_density_offsets": 64,  # MoGe-2's anchor sampling ∝ 1/local density (K offsets); 0 = uniform
         "trunc": 1.0,
+        "mask_positive": "finite",  # mask target 1 on finite depth, 0 on sky, no loss on unknown (MoGe's
+                                    # "only_known"); not_sky: 1 wherever not sky (MoGe's default, unknown as 1)
         "align_anchors": 64,      # anchors tried per alignment (two rounds, see train.align); 0 = all (exact)
         "gamma_metric": 1.0,
         "gamma_scalefield": 0.2,
@@ -76,7 +97,10 @@ DEFAULTS: dict = {
 
 CHOICES = {"stage": (1, 2), "device": ("auto", "cpu", "cuda"), "precision": ("auto", "bf16", "fp32"),
            "data.by": ("run", "source", "focal"), "model.size": ("tiny", "small", "base", "large"),
-           "model.decoder": ("", "tiny", "small", "base", "large")}
+           "model.decoder": ("", "tiny", "small", "base", "large"), "model.encoder": ("dinov3", "dinov2"),
+           "model.scale": ("field", "global"), "model.registers": (0, 4),
+           "loss.mask_positive": ("finite", "not_sky")}
+PATCH = {"dinov2": 14, "dinov3": 16}
 
 
 class ConfigError(ValueError):
@@ -161,3 +185,20 @@ def check(cfg: dict) -> None:
         raise ConfigError(f"model.tokens={tokens!r}: expected [low, high] with 0 < low ≤ high")
     if cfg["stage"] == 2 and not cfg["init_from"]:
         raise ConfigError("stage=2 needs init_from (a Stage-1 checkpoint) to start from")
+    if cfg["model"]["registers"] and cfg["model"]["encoder"] != "dinov2":
+        raise ConfigError("model.registers is for model.encoder='dinov2' (DINOv3 has its storage tokens)")
+    if not 0 <= cfg["optim"]["ema"] < 1:
+        raise ConfigError(f"optim.ema={cfg['optim']['ema']!r}: expected a decay in [0, 1) (0 = off)")
+    _check_image_holds_tokens(cfg)
+
+
+def _check_image_holds_tokens(cfg: dict) -> None:
+    """The training image must be at least the token grid's pixel size for the largest token count, so that the
+    encoder never sees an up-sampled image (MoGe's images are 0.25–1 Mpx for 1200–2500 tokens)."""
+    width, height = cfg["data"]["width"], cfg["data"]["height"]
+    patch = PATCH[cfg["model"]["encoder"]]
+    rows, cols = token_grid(cfg["model"]["tokens"][1], height, width)
+    if rows * patch > height or cols * patch > width:
+        raise ConfigError(f"data.width×data.height = {width}×{height} is smaller than the {rows}×{cols} token grid "
+                          f"of model.tokens={cfg['model']['tokens'][1]} ({cols * patch}×{rows * patch} px with "
+                          f"{patch}-px patches): enlarge the image or lower model.tokens")

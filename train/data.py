@@ -17,11 +17,12 @@ from train.ops import depth_to_points
 
 
 def make_stream(cfg: dict, rank: int = 0, world: int = 1) -> TorchStream:
-    """This rank's training stream: the configured runs and mix, augmented to the fixed training size."""
+    """This rank's training stream: the configured runs and mix, augmented to the fixed training size, the crop
+    centred on the principal point unless ``data.random_crop_position`` (see `sharding.augment`)."""
     data = cfg["data"]
     augment = Augment(out_width=data["width"], out_height=data["height"], fov_scale=tuple(data["fov_scale"]),
                       aspect_jitter=tuple(data["aspect_jitter"]), colour=data["colour"], blur_prob=data["blur_prob"],
-                      jpeg_prob=data["jpeg_prob"])
+                      jpeg_prob=data["jpeg_prob"], centre_on_principal_point=not data["random_crop_position"])
     stream = Stream(data["runs"], by=data["by"], weights=data["weights"] or None, seed=cfg["seed"],
                     batch_size=data["batch_size"], rank=rank, world=world, augment=augment)
     return TorchStream(stream)

@@ -169,7 +169,12 @@ def _triangle_valid(valid: torch.Tensor) -> torch.Tensor:
 def normal_loss(pred, gt, valid, beta: float = 3 * DEG, max_angle: float = 90 * DEG):
     """Angles between the predicted and GT normals of the 4 corner triangles of every 2×2 cell (each triangle
     needs 3 valid GT vertices), capped at ``max_angle``, smooth-L1 with β = 3°; mean over cells of the 4 summed
-    terms / (4·max(H, W)), as MoGe. Invariant to p̂ → s·p̂ + t (s > 0); exactly 0 for a perfect prediction."""
+    terms / (4·max(H, W)), as MoGe. Invariant to p̂ → s·p̂ + t (s > 0); exactly 0 for a perfect prediction.
+
+    MoGe also clamps the angle from below at 1° (0.1° in the edge loss), so that angles under it have zero
+    gradient and a constant floor. We do not: below β the penalty is 0.5·θ²/β, whose gradient θ/β already fades
+    (≤ 1/3 at 1°), so the difference is that floor — which would keep a perfect prediction from scoring 0 — and
+    a small pull towards exact normals that MoGe leaves out."""
     g = _zero_invalid(gt, valid)
     angle = angle_between(_triangle_normals(pred), _triangle_normals(g)).clamp(max=max_angle)
     terms = smooth_l1(angle, beta) * _triangle_valid(valid)
@@ -190,10 +195,15 @@ def edge_loss(pred, gt, valid, beta: float = 3 * DEG, max_angle: float = 90 * DE
     return total / (2 * max(valid.shape[1:]))
 
 
-def mask_loss(mask_prob, sky):
-    """‖M̂ − (1 − M_inf)‖² averaged over pixels: the mask says "not sky" (unknown pixels count as not sky)."""
-    target = (~sky).to(mask_prob.dtype)
-    return ((mask_prob - target) ** 2).mean((1, 2))
+def mask_loss(mask_prob, valid, sky, positive: str = "finite"):
+    """MoGe's ``mask_l2_loss`` (``moge/train/losses.py``): mean over all H×W pixels of
+    pos·(1 − M̂)² + sky·M̂², the paper's ‖M̂ − (1 − M_inf)‖² restricted to labelled pixels. ``positive="finite"``
+    (MoGe's ``finite_depth_mask: "only_known"``): pos = finite depth, and unknown (NaN) pixels carry no loss —
+    a LiDAR gap is often real sky, so calling it "not sky" would teach the wrong mask. ``"not_sky"`` (MoGe's
+    default): pos = every pixel that is not sky, unknown included."""
+    pos = valid if positive == "finite" else ~sky
+    m = mask_prob
+    return (pos * (1 - m) ** 2 + sky * m**2).mean((1, 2))
 
 
 # ---------------------------------------------------------------------------------------------- Stage 2
@@ -220,7 +230,13 @@ def metric_loss(metric_points, gt, valid):
 
 
 def scalefield_loss(scale, points_corrected, gt, valid, clamp=(0.05, 20.0), beta: float = math.log(1.25)):
-    """⟨|log ŝ − log clamp(s, 0.05, 20)|_β⟩ with 1/z weights, s the closed-form target (`scale_target`)."""
+    """⟨|log ŝ − log clamp(s, 0.05, 20)|_β⟩ with 1/z weights, s the closed-form target (`scale_target`).
+
+    |x|_β is the Huber penalty in its smooth-L1 form (`train.ops.smooth_l1`: 0.5·x²/β below β, |x| − β/2 above),
+    i.e. slope 1 in the linear part, like the L1 terms it is weighed against (L_metric, L_relative). Huber's other
+    form, 0.5·x² / β·(|x| − β/2), is β times it: with β = log 1.25 that would make γ_s 4.5× weaker than the
+    paper's 0.2 reads. The supplement gives β and γ but not the form; we take the one in which γ is the weight of
+    an L1-like term."""
     g = _zero_invalid(gt, valid)
     target = scale_target(points_corrected, g).clamp(*clamp)
     penalty = smooth_l1(torch.log(scale.clamp_min(1e-12)) - torch.log(target), beta)
@@ -228,8 +244,9 @@ def scalefield_loss(scale, points_corrected, gt, valid, clamp=(0.05, 20.0), beta
 
 
 def ray_loss(metric_points, gt, valid, clamp=(0.05 * DEG, 30 * DEG), beta: float = 3 * DEG):
-    """⟨|∠(p̃, p)|_β⟩ with 1/z weights, the angle clamped to [0.05°, 30°]. The penalty's floor at 0.05° is
-    subtracted (a constant), so a perfect prediction scores exactly 0."""
+    """⟨|∠(p̃, p)|_β⟩ with 1/z weights, the angle (radians) clamped to [0.05°, 30°]. The penalty's floor at 0.05°
+    is subtracted (a constant), so a perfect prediction scores exactly 0. |·|_β is smooth-L1 as in
+    `scalefield_loss` (slope 1 above β): Huber's 0.5·x² form would scale γ_r by β = 3° = 0.052, i.e. 19× weaker."""
     g = _zero_invalid(gt, valid)
     angle = angle_between(metric_points, torch.where(valid[..., None], g, 1.0)).clamp(*clamp)
     floor = smooth_l1(torch.tensor(clamp[0]), beta)
@@ -274,7 +291,7 @@ def relative_losses(out: dict, batch: dict, weights: dict, cfg: dict, generator=
     if used["edge"]:
         terms["edge"] = edge_loss(pred, gt, valid)
     if used["mask"]:
-        terms["mask"] = mask_loss(out["mask"].float(), batch["sky"])
+        terms["mask"] = mask_loss(out["mask"].float(), valid, batch["sky"], cfg["mask_positive"])
     terms["_weights"] = {t: table[:, i] for i, t in enumerate(TERMS)}
     terms["_scale"] = scale
     return terms

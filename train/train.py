@@ -30,6 +30,8 @@ from train.data import make_loader, make_stream, to_device
 from train.losses import metric_losses, relative_losses, total_loss
 from train.model import GeometryModel
 
+# Weights a Stage-1 checkpoint may lack or have in another form: the Stage-2 heads (``model.scale`` field/global).
+STAGE2_PREFIXES = ("heads.scale.", "heads.delta.", "scale_mlp.")
 # Keys that may differ when a run is resumed (how long and how it reports, not what it computes).
 RESUMABLE_CHANGES = {"max_steps", "max_minutes", "log_every", "ckpt_every", "data.workers"}
 
@@ -54,12 +56,19 @@ def setup_distributed(cfg: dict) -> tuple[int, int, torch.device]:
 
 
 def build_model(cfg: dict) -> GeometryModel:
-    model = GeometryModel(cfg["model"]["size"], cfg["model"]["delta_max"], cfg["model"]["decoder"])
-    if cfg["model"]["pretrained"]:
-        report = model.encoder.load_pretrained(cfg["model"]["pretrained"])
-        print(f"encoder: {len(report['loaded'])} tensors loaded from {cfg['model']['pretrained']}; "
-              f"missing {report['missing'][:8]}; unexpected {report['unexpected'][:8]}", file=sys.stderr)
+    """The model of ``cfg["model"]``; with ``model.pretrained`` its encoder loaded strictly from that file (a full
+    report on stderr; `train.vit.PretrainedError` unless every encoder tensor loads)."""
+    m = cfg["model"]
+    model = GeometryModel(m["size"], m["delta_max"], m["decoder"], encoder=m["encoder"], registers=m["registers"],
+                          hidden_ratio=m["hidden_ratio"], scale=m["scale"], recover_shift=m["recover_shift"])
+    if m["pretrained"]:
+        model.encoder.load_pretrained(m["pretrained"])
     return model
+
+
+def inference_weights(state: dict) -> dict:
+    """The weights a checkpoint is evaluated (and a Stage-2 run initialised) with: its EMA when it has one."""
+    return state.get("ema") or state["model"]
 
 
 def build_optimizer(model: GeometryModel, cfg: dict) -> torch.optim.AdamW:
@@ -86,9 +95,60 @@ def learning_rate_factor(step: int, halve_every: int) -> float:
     return 0.5 ** (step // halve_every) if halve_every > 0 else 1.0
 
 
+def encoder_ramp(step: int, freeze: int, ramp: int) -> float:
+    """MoGe's encoder warm-up (``configs/train/v1.json`` ``lr_lambda`` max(0, min(1, (step − 1000)/1000))): 0 for
+    the first ``freeze`` steps (the new decoder learns on fixed features), then linear to 1 over ``ramp`` steps."""
+    if step < freeze:
+        return 0.0
+    return 1.0 if ramp <= 0 else min(1.0, (step - freeze) / ramp)
+
+
+def group_rates(cfg: dict, step: int) -> dict:
+    """The learning-rate multiplier of each parameter group at this step."""
+    optim = cfg["optim"]
+    factor = learning_rate_factor(step, optim["halve_every"])
+    return {"encoder": factor * encoder_ramp(step, optim["encoder_freeze_steps"], optim["encoder_ramp_steps"]),
+            "decoder": factor, "fields": factor}
+
+
 def tokens_for_step(cfg: dict, step: int) -> int:
+    """The token budget of a step: the lowest of ``model.tokens`` for the first ``model.low_token_steps`` steps
+    (MoGe's ``low_resolution_training_steps``), then drawn uniformly from the range by (seed, step), so that every
+    rank draws the same."""
     low, high = cfg["model"]["tokens"]
+    if step < cfg["model"]["low_token_steps"]:
+        return low
     return int(np.random.default_rng([cfg["seed"], step, 11]).integers(low, high + 1))
+
+
+class WeightAverage:
+    """MoGe's EMA of the weights (``torch.optim.swa_utils.AveragedModel`` with 0.999·avg + 0.001·param): the
+    first update copies the parameters, each later one moves the average by (1 − decay) towards them. Buffers
+    are the model's own. `state_dict` is a full model state dict with the averaged parameters."""
+
+    def __init__(self, model, decay: float) -> None:
+        self.decay = decay
+        self.names = [n for n, _ in model.named_parameters()]
+        self.params = [p.detach().clone() for p in model.parameters()]
+        self.updates = 0
+
+    @torch.no_grad()
+    def update(self, model) -> None:
+        current = [p.detach() for p in model.parameters()]
+        if self.updates == 0:
+            torch._foreach_copy_(self.params, current)
+        else:
+            torch._foreach_lerp_(self.params, current, 1 - self.decay)
+        self.updates += 1
+
+    def state_dict(self, model) -> dict:
+        state = model.state_dict()
+        state.update({name: p.clone() for name, p in zip(self.names, self.params, strict=True)})
+        return state
+
+    def load(self, state: dict, updates: int) -> None:
+        self.params = [state[name].to(p.device).clone() for name, p in zip(self.names, self.params, strict=True)]
+        self.updates = updates
 
 
 def autocast(cfg: dict, device: torch.device):
@@ -101,9 +161,13 @@ def autocast(cfg: dict, device: torch.device):
 # ------------------------------------------------------------------------------------------ checkpoints
 
 
-def save_checkpoint(path: str, model, optimizer, step: int, stream_state: dict, cfg: dict) -> None:
+def save_checkpoint(path: str, model, optimizer, step: int, stream_state: dict, cfg: dict,
+                    ema: WeightAverage | None = None) -> None:
     state = {"model": _unwrap(model).state_dict(), "optimizer": optimizer.state_dict(), "step": step,
              "stream": stream_state, "config": cfg, "stage": cfg["stage"]}
+    if ema is not None:
+        state["ema"] = ema.state_dict(_unwrap(model))
+        state["ema_updates"] = ema.updates
     tmp = path + ".tmp"
     torch.save(state, tmp)
     os.replace(tmp, path)
@@ -115,6 +179,7 @@ def load_checkpoint(path: str) -> dict:
 
 def _unwrap(model):
     return model.module if hasattr(model, "module") else model
+
 
 
 def _resume_differences(saved: dict, cfg: dict) -> list[str]:
@@ -129,7 +194,7 @@ def compute_loss(model, batch: dict, cfg: dict, step: int, rank: int, num_tokens
     """The model under autocast (bf16 on CUDA), the losses in float32 outside it."""
     device = batch["rgb"].device
     with autocast(cfg, device):
-        out = model(batch["rgb"], num_tokens)
+        out = model(batch["rgb"], num_tokens, metric=cfg["stage"] == 2)
     generator = torch.Generator(device=device)
     generator.manual_seed(int(np.random.default_rng([cfg["seed"], step, rank, 13]).integers(2**62)))
     weights = {t: cfg["loss"][t] for t in ("synthetic", "sfm", "lidar")}
@@ -162,28 +227,34 @@ def train(cfg: dict, out_dir: str) -> dict:
     model = build_model(cfg)
     if cfg["init_from"] and resumed is None:
         start = load_checkpoint(cfg["init_from"])
-        model.load_state_dict(start["model"])
-        print(f"model weights from {cfg['init_from']} (stage {start['stage']}, step {start['step']})",
-              file=sys.stderr)
+        missing, unexpected = model.load_state_dict(inference_weights(start), strict=False)
+        if any(not name.startswith(STAGE2_PREFIXES) for name in [*missing, *unexpected]):
+            raise config_module.ConfigError(f"init_from={cfg['init_from']} does not fit this model: missing "
+                                            f"{missing}, unexpected {unexpected}")
+        print(f"model weights from {cfg['init_from']} (stage {start['stage']}, step {start['step']}, "
+              f"{'EMA' if start.get('ema') else 'raw'} weights)", file=sys.stderr)
     model.to(device)
     optimizer = build_optimizer(model, cfg)
     dataset = make_stream(cfg, rank, world)
     step = 0
+    ema = WeightAverage(model, cfg["optim"]["ema"]) if cfg["optim"]["ema"] > 0 and rank == 0 else None
     if resumed is not None:
         model.load_state_dict(resumed["model"])
         optimizer.load_state_dict(resumed["optimizer"])
         step = resumed["step"]
         dataset.load_state_dict(resumed["stream"])
+        if ema is not None:
+            ema.load(resumed["ema"], resumed["ema_updates"])
         print(f"resuming {last} at step {step}", file=sys.stderr)
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.index is not
                                                           None else None)
     is_main = rank == 0
     if is_main and step == 0:
-        save_checkpoint(os.path.join(out_dir, "ckpt-0.pt"), model, optimizer, 0, dataset.state_dict(), cfg)
+        save_checkpoint(os.path.join(out_dir, "ckpt-0.pt"), model, optimizer, 0, dataset.state_dict(), cfg, ema)
 
     log = open(os.path.join(out_dir, "log.jsonl"), "a") if is_main else None
-    stats = {"steps": 0, "samples": 0, "wait": 0.0, "time": 0.0}
+    stats = {"steps": 0, "samples": 0, "wait": 0.0, "time": 0.0, "skipped": 0}
     began = time.perf_counter()
     stream_state = dataset.state_dict()
     first_step = step
@@ -194,15 +265,19 @@ def train(cfg: dict, out_dir: str) -> dict:
         for batch in iterator:
             fetched = time.perf_counter()
             batch = to_device(batch, device)
-            factor = learning_rate_factor(step, cfg["optim"]["halve_every"])
+            rates = group_rates(cfg, step)
             for group in optimizer.param_groups:
-                group["lr"] = group["base_lr"] * factor
+                group["lr"] = group["base_lr"] * rates[group["name"]]
             loss, logged = compute_loss(model, batch, cfg, step, rank, tokens_for_step(cfg, step))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg["optim"]["grad_clip"])
             if torch.isfinite(norm):
                 optimizer.step()
+            else:  # counted and logged: a run whose every step is skipped has stopped learning
+                stats["skipped"] += 1
+            if ema is not None:
+                ema.update(_unwrap(model))
             step += 1
             stream_state = dataset.state_after(batch["batch_index"])
             if device.type == "cuda":
@@ -215,8 +290,9 @@ def train(cfg: dict, out_dir: str) -> dict:
                 stats["time"] += done - tick
             tick = done
             if is_main and (step % cfg["log_every"] == 0 or step == cfg["max_steps"]):
-                record = {"step": step, "loss": float(loss.detach()), **logged, "lr_decoder": factor *
-                          cfg["optim"]["lr_decoder"], "grad_norm": float(norm), **_rates(stats)}
+                record = {"step": step, "loss": float(loss.detach()), **logged, "lr_decoder": rates["decoder"] *
+                          cfg["optim"]["lr_decoder"], "lr_encoder": rates["encoder"] * cfg["optim"]["lr_encoder"],
+                          "grad_norm": float(norm), **_rates(stats)}
                 log.write(json.dumps(record) + "\n")
                 log.flush()
                 print(" ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in record.items()),
@@ -224,8 +300,8 @@ def train(cfg: dict, out_dir: str) -> dict:
             out_of_time = _out_of_time(cfg, began, world, device)
             if is_main and (step % cfg["ckpt_every"] == 0 or step == cfg["max_steps"] or out_of_time):
                 path = os.path.join(out_dir, f"ckpt-{step}.pt")
-                save_checkpoint(path, model, optimizer, step, stream_state, cfg)
-                save_checkpoint(last, model, optimizer, step, stream_state, cfg)
+                save_checkpoint(path, model, optimizer, step, stream_state, cfg, ema)
+                save_checkpoint(last, model, optimizer, step, stream_state, cfg, ema)
             if step >= cfg["max_steps"] or out_of_time:
                 break
         else:  # the epoch ran out: the next one reshuffles
@@ -234,7 +310,7 @@ def train(cfg: dict, out_dir: str) -> dict:
             continue
         break
     if is_main:
-        save_checkpoint(last, model, optimizer, step, stream_state, cfg)
+        save_checkpoint(last, model, optimizer, step, stream_state, cfg, ema)
         log.close()
     summary = {"step": step, **_rates(stats)}
     if device.type == "cuda":
@@ -257,7 +333,7 @@ def _out_of_time(cfg: dict, began: float, world: int, device: torch.device) -> b
 def _rates(stats: dict) -> dict:
     t = max(stats["time"], 1e-9)
     return {"steps_per_s": stats["steps"] / t, "samples_per_s": stats["samples"] / t,
-            "loader_share": stats["wait"] / t}
+            "loader_share": stats["wait"] / t, "skipped_steps": stats["skipped"]}
 
 
 # ---------------------------------------------------------------------------------------------- command

@@ -109,11 +109,25 @@ def test_edge_loss_on_analytic_planes():
     assert L.edge_loss(rotated, gt, valid).item() == pytest.approx(expected, rel=1e-4)
 
 
-def test_mask_loss():
-    _, _, sky, _ = _scene(sky_rows=6)
-    target = (~sky).float()
-    assert L.mask_loss(target, sky).max() == 0
-    assert L.mask_loss(torch.full_like(target, 0.5), sky).tolist() == pytest.approx([0.25, 0.25])
+def test_mask_loss_supervises_finite_pixels_and_sky_but_not_unknown_ones():
+    """MoGe's mask_l2_loss with the "only_known" positive target: finite depth → 1, sky → 0, unknown (NaN, e.g. a
+    LiDAR gap over real sky) carries no loss. A mask that says "not sky" only where depth is known is perfect."""
+    from train.config import DEFAULTS
+
+    gt, valid, sky, k = _scene(sky_rows=6)
+    gt[:, 6:12, 40:] = torch.nan  # unknown pixels below the sky
+    valid = torch.isfinite(gt).all(-1)
+    batch = {"points": gt, "valid": valid, "sky": sky, "intrinsics": k, "label_type": ["lidar", "synthetic"]}
+    weights = {t: DEFAULTS["loss"][t] for t in ("synthetic", "sfm", "lidar")}
+    out = {"points": torch.nan_to_num(gt, nan=1.0), "mask": valid.float()}
+    terms = L.relative_losses(out, batch, weights, DEFAULTS["loss"])
+    assert terms["mask"].abs().max() == 0
+    half = torch.full_like(valid, 0.5, dtype=torch.float32)
+    labelled = (valid | sky).float().mean((1, 2))
+    assert torch.allclose(L.mask_loss(half, valid, sky), 0.25 * labelled)  # the mean runs over all pixels
+    # MoGe's default target (not sky → 1, unknown included)
+    assert torch.allclose(L.mask_loss(half, valid, sky, "not_sky"), torch.full((2,), 0.25))
+    assert (L.mask_loss(valid.float(), valid, sky, "not_sky") > 0).all()
 
 
 def test_closed_form_scale_target_is_the_least_squares_minimiser():
