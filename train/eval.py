@@ -15,7 +15,10 @@ a 64×64 masked-nearest sample with weights 1/d):
 - ``ray`` (metric samples: elsewhere the map's shift and so its directions are free): the angle between each
   point's direction and the GT ray K⁻¹[u, v, 1], ``mae_deg`` (mean, degrees) and ``pct_3deg`` (share under 3°),
   of the metric points (Stage 2) or of the relative points as they are (Stage 1);
-  ``ray_recovered`` (Stage 1): the same after MoGe's z-shift recovery (`train.ops.recover_focal_shift`).
+  ``ray_recovered`` (Stage 1): the same after MoGe's z-shift recovery (`train.ops.recover_focal_shift`);
+  ``fov`` (metric samples): the horizontal field of view of the predicted map (MoGe's focal recovery on the
+  metric points, or the relative ones in Stage 1) against the GT's, ``mae_deg`` and the signed ``deviation_deg``
+  (MoGe's ``fov_x`` metric).
 
 Each is the mean over samples (``null`` where no sample qualifies); ``--limit N`` takes N samples evenly
 spaced over the runs' catalogue, each once.
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
 import numpy as np
@@ -87,19 +91,22 @@ def score_sample(out: dict, batch: dict, stage2: bool, anchors: int = 0) -> dict
     if not bool(batch["metric"][0]):
         return scores
     k = batch["intrinsics"][0]
+    points = out["metric_points"] if stage2 else out["points"]
+    focal, shift = recover_focal_shift(points, out["mask"] > 0.5)
     if stage2:
         scores["metric"] = depth_metrics(out["metric_points"][0, ..., 2], gt, valid)
-        scores["ray"] = ray_metrics(out["metric_points"][0], k, valid)
     else:
-        scores["ray"] = ray_metrics(out["points"][0], k, valid)
-        _, shift = recover_focal_shift(out["points"], out["mask"] > 0.5)
-        scores["ray_recovered"] = ray_metrics(out["points"][0] + torch.stack([0 * shift, 0 * shift, shift], -1),
-                                              k, valid)
+        scores["ray_recovered"] = ray_metrics(points[0] + torch.stack([0 * shift, 0 * shift, shift], -1), k, valid)
+    scores["ray"] = ray_metrics(points[0], k, valid)
+    h, w = valid.shape
+    fov = 2 * math.degrees(math.atan(w / (float(focal[0]) * math.hypot(w, h))))  # f is over the half diagonal
+    error = fov - 2 * math.degrees(math.atan(w / (2 * float(k[0, 0]))))
+    scores["fov"] = (abs(error), error)
     return scores
 
 
 METRIC_NAMES = {"relative": ("abs_rel", "delta1"), "metric": ("abs_rel", "delta1"), "ray": ("mae_deg", "pct_3deg"),
-                "ray_recovered": ("mae_deg", "pct_3deg")}
+                "ray_recovered": ("mae_deg", "pct_3deg"), "fov": ("mae_deg", "deviation_deg")}
 
 
 def evaluate(checkpoint: str, runs: list[str], limit: int | None = None, tokens: int | None = None,
@@ -122,7 +129,7 @@ def evaluate(checkpoint: str, runs: list[str], limit: int | None = None, tokens:
             out = model(batch["rgb"], tokens or cfg["model"]["eval_tokens"], metric=stage2)
             for name, values in score_sample(out, batch, stage2, anchors).items():
                 _add(sums[name], values)
-    reported = ("relative", "metric", "ray") if stage2 else ("relative", "ray", "ray_recovered")
+    reported = ("relative", "metric", "ray", "fov") if stage2 else ("relative", "ray", "ray_recovered", "fov")
     result = {name: _mean(sums[name], METRIC_NAMES[name]) for name in reported}
     result["samples"] = sums["relative"][2]
     return result

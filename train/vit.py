@@ -191,8 +191,10 @@ class VisionTransformer(nn.Module):
     def depth(self) -> int:
         return len(self.blocks)
 
-    def interpolate_pos(self, rows: int, cols: int, dtype: torch.dtype) -> torch.Tensor:
-        """DINOv2's ``interpolate_pos_encoding`` for a rows × cols token grid (CLS entry first), in ``dtype``."""
+    def interpolate_pos(self, rows: int, cols: int, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """DINOv2's ``interpolate_pos_encoding`` for a rows × cols token grid (CLS entry first), in ``dtype``
+        (default: the embedding's)."""
+        dtype = dtype or self.pos_embed.dtype
         grid_size = self.pos_embed.shape[1] - 1
         side = math.isqrt(grid_size)
         if rows * cols == grid_size and rows == cols:

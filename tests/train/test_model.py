@@ -76,7 +76,7 @@ def test_an_exact_point_map_survives_the_output_path_under_bf16_autocast():
     depth = (3 + 0.8 * torch.sin(u / 37) + 0.004 * v)[None]
     gt = depth_to_points(depth, k)
     raw = torch.cat([gt[..., :2] / gt[..., 2:], torch.log(gt[..., 2:])], -1).permute(0, 3, 1, 2)
-    model = GeometryModel("tiny", encoder="dinov2").eval()
+    model = GeometryModel("tiny").eval()
     width = model.heads["points"].conv.in_channels - 2
     parts = [p for coord in range(3) for p in _bf16_parts(raw[:, coord:coord + 1])]
     features = torch.cat([*parts, torch.zeros(1, width - 9, h, w)], 1)

@@ -111,6 +111,7 @@ def test_the_ray_score_is_for_metric_samples_only():
     batch = {"valid": torch.ones(1, h, w, dtype=torch.bool), "depth": depth, "intrinsics": k}
     metric = score_sample(out, {**batch, "metric": torch.tensor([True])}, stage2=True, anchors=16)
     assert metric["ray"][0] == pytest.approx(0.0, abs=1e-6) and metric["metric"][0] == pytest.approx(0, abs=1e-6)
+    assert metric["fov"][0] == pytest.approx(0.0, abs=1e-3)  # the focal recovered from a perfect map is the GT's
     relative = score_sample(out, {**batch, "metric": torch.tensor([False])}, stage2=True, anchors=16)
     assert set(relative) == {"relative"}
 
@@ -137,7 +138,7 @@ def test_stage1_learns_relative_geometry_on_held_out_scenes(corpus, stage1):
     before = evaluate(str(stage1 / "ckpt-0.pt"), heldout, anchors=64)
     after = evaluate(str(stage1 / "last.pt"), heldout, anchors=64)
     print("stage 1, held-out, step 0 → 300:", json.dumps(before), json.dumps(after))
-    assert set(after) == {"relative", "ray", "ray_recovered", "samples"}
+    assert set(after) == {"relative", "ray", "ray_recovered", "fov", "samples"}
     assert after["samples"] == before["samples"] >= 10
     assert after["relative"]["abs_rel"] < 0.75 * before["relative"]["abs_rel"], (before, after)
     assert after["relative"]["delta1"] > before["relative"]["delta1"] + 0.1
@@ -175,7 +176,7 @@ def test_stage2_from_the_stage1_checkpoint_lowers_metric_abs_rel(corpus, stage1,
     before = json.loads(run.stdout)
     after = evaluate(str(out / "last.pt"), [str(corpus / "heldout")], anchors=64)
     print("stage 2, held-out, step 0 → 300:", json.dumps(before), json.dumps(after))
-    assert set(before) == {"relative", "metric", "ray", "samples"}
+    assert set(before) == {"relative", "metric", "ray", "fov", "samples"}
     assert set(before["ray"]) == {"mae_deg", "pct_3deg"} and set(before["metric"]) == {"abs_rel", "delta1"}
     assert after["metric"]["abs_rel"] < 0.97 * before["metric"]["abs_rel"], (before, after)
     assert after["metric"]["delta1"] > before["metric"]["delta1"] + 0.04, (before, after)

@@ -9,7 +9,8 @@ import pytest
 torch = pytest.importorskip("torch")
 import torch.nn.functional as F  # noqa: E402
 
-from train.vit import PretrainedError, VisionTransformer  # noqa: E402
+from train import vit  # noqa: E402
+from train.vit import VisionTransformer  # noqa: E402
 
 # facebookresearch/dinov3 dinov3/hub/backbones.py dinov3_vit{s,b,l}16 and dinov2 dinov2/models/vision_transformer.py
 # vit_{small,base,large}: (embed dim, depth, heads)
@@ -154,7 +155,7 @@ def test_loading_refuses_an_incomplete_or_foreign_checkpoint_with_a_full_report(
     state = _official_state(official_dinov2_shapes(dim, depth))
     good = tmp_path / "good.pth"
     torch.save({f"module.{k}": v for k, v in state.items()}, good)
-    encoder = VisionTransformer("tiny", "dinov2")
+    encoder = VisionTransformer("tiny")  # DINOv2 by default
     encoder.load_pretrained(str(good))  # complete: loads
     cases = {
         "a block missing": {k: v for k, v in state.items() if not k.startswith("blocks.7.")},
@@ -167,8 +168,9 @@ def test_loading_refuses_an_incomplete_or_foreign_checkpoint_with_a_full_report(
         path = tmp_path / "broken.pth"
         torch.save(broken, path)
         capsys.readouterr()
-        with pytest.raises(PretrainedError, match="does not fit"):
+        with pytest.raises(ValueError, match="does not fit") as raised:
             encoder.load_pretrained(str(path))
+        assert isinstance(raised.value, vit.PretrainedError)
         report = capsys.readouterr().err
         assert "INCOMPLETE" in report or "unexpected:" in report, case
     # the last (DINOv3) report names everything: the learned positions it lacks, its 16-px patches, and its
@@ -194,10 +196,10 @@ def _dinov2_interpolate_pos_encoding(pos_embed, rows, cols, offset=0.1, antialia
 @pytest.mark.parametrize("registers", [0, 4])
 def test_dinov2_position_embedding_is_interpolated_as_dinov2_does(registers):
     torch.manual_seed(0)
-    encoder = VisionTransformer("tiny", "dinov2", registers=registers)
+    encoder = VisionTransformer("tiny", "dinov2", registers=registers) if registers else VisionTransformer("tiny")
     offset, antialias = (0.0, True) if registers else (0.1, False)  # dinov2/hub/backbones.py *_reg vs plain
     for rows, cols in ((37, 37), (30, 40), (24, 49), (52, 69), (3, 4)):
-        got = encoder.interpolate_pos(rows, cols, torch.float32)
+        got = encoder.interpolate_pos(rows, cols)
         want = _dinov2_interpolate_pos_encoding(encoder.pos_embed.detach(), rows, cols, offset, antialias)
         assert torch.allclose(got, want, atol=1e-7), (rows, cols)
 
