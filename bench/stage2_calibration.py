@@ -39,11 +39,11 @@ sys.path.insert(0, REPO)
 
 # The README's CPU recipe (train/README section "On a CPU").
 CPU_RECIPE = ["model.size=tiny", "data.width=64", "data.height=48", "data.batch_size=4", "data.workers=0",
-              "model.tokens=[12,12]", "model.eval_tokens=48", "loss.global_align_resolution=16",
+              "model.tokens=[12,12]", "model.eval_tokens=12", "loss.global_align_resolution=16",
               "loss.local_align_resolutions=[8,6,4]", "loss.local_patches=[4,16,32]", "loss.local_min_points=16",
               "loss.align_anchors=16", "optim.encoder_freeze_steps=0", "optim.encoder_ramp_steps=0", "optim.ema=0.99"]
 STAGE1_RATES = ["optim.lr_encoder=3e-4", "optim.lr_decoder=1e-3"]
-STAGE2_RATES = ["optim.lr_encoder=1e-4", "optim.lr_decoder=1e-3", "optim.lr_fields=1e-2"]
+STAGE2_RATES = ["optim.lr_encoder=1e-4", "optim.lr_decoder=3e-4", "optim.lr_fields=3e-3"]
 STAGE1_STEPS, STAGE2_STEPS = 300, 600
 NARROW_BAND = (55.0, 65.0)
 VARIANTS = {"full": [], "no_ray": ["model.delta_max=0.0"], "global": ["model.scale=global"],
@@ -94,6 +94,70 @@ def evaluate(checkpoint: str, runs: list[str]) -> dict:
                          "--anchors", "64", threads_env=ONE_THREAD))
 
 
+def fov_blind_floor(runs: list[str]) -> tuple[float, float]:
+    """(ray MaeDeg, hFOV) of the best camera that ignores the image: the pinhole with one horizontal FOV for every
+    sample and a centred principal point, against each held-out sample's GT rays. A model that cannot see the
+    field of view cannot do better."""
+    import numpy as np
+
+    from sharding.stream import Stream
+
+    stream = Stream(runs)
+    cameras = [(s["intrinsics"], s["depth"].shape) for s in map(stream.read_row, range(len(stream.catalogue))) if s]
+
+    def error(fov: float) -> float:
+        errors = []
+        for k, (h, w) in cameras:
+            v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+            f = (w / 2) / np.tan(np.radians(fov) / 2)
+            a = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], -1)
+            b = np.stack([(u - (w - 1) / 2) / f, (v - (h - 1) / 2) / f, np.ones_like(u)], -1)
+            cos = (a * b).sum(-1) / np.linalg.norm(a, axis=-1) / np.linalg.norm(b, axis=-1)
+            errors.append(np.degrees(np.arccos(np.clip(cos, -1, 1))).mean())
+        return float(np.mean(errors))
+
+    return min((error(fov), fov) for fov in np.arange(20.0, 112.5, 2.5))
+
+
+def scale_floors(checkpoint: str, runs: list[str]) -> tuple[float, float]:
+    """Metric AbsRel of the Stage-1 map (its z after the z-shift recovery) scaled (a) by the one scale that suits
+    all held-out samples best — what a model blind to each scene's size can reach — and (b) by each sample's own
+    best scale (the 1/d-weighted median, AbsRel's optimum), what a perfect scale head would reach on this map."""
+    import numpy as np
+    import torch
+
+    from sharding.stream import Stream
+    from sharding.torch_stream import collate
+    from train.data import to_device
+    from train.eval import load_model
+    from train.ops import recover_focal_shift
+
+    model, cfg, _ = load_model(checkpoint, "cpu")
+    stream = Stream(runs)
+    pairs = []
+    with torch.no_grad():
+        for row in range(len(stream.catalogue)):
+            batch = to_device(collate([stream.read_row(row)], 0), torch.device("cpu"))
+            out = model(batch["rgb"], cfg["model"]["eval_tokens"], metric=False)
+            _, shift = recover_focal_shift(out["points"], out["mask"] > 0.5)
+            valid = batch["valid"][0]
+            z = (out["points"][0, ..., 2] + shift[0])[valid].double().numpy()
+            pairs.append((z, batch["depth"][0][valid].double().numpy()))
+
+    def abs_rel(scales):
+        return float(np.mean([np.mean(np.abs(s * z - d) / d) for s, (z, d) in zip(scales, pairs, strict=True)]))
+
+    def best(ratios, weights):  # argmin_s Σ w·|s − r| (AbsRel for s·z vs d: r = d/z, w = z/d)
+        order = np.argsort(ratios)
+        cum = np.cumsum(weights[order])
+        return ratios[order][np.searchsorted(cum, cum[-1] / 2)]
+
+    own = [best(d / z, z / d) for z, d in pairs]
+    ratios, weights = np.concatenate([d / z for z, d in pairs]), np.concatenate([z / d / len(z) for z, d in pairs])
+    one = best(ratios, weights)
+    return abs_rel([one] * len(pairs)), abs_rel(own)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="", help="keep runs and checkpoints here (default: a temporary folder)")
@@ -128,6 +192,8 @@ def main() -> None:
         jobs["full@outside"] = (os.path.join(root, "stage2-full", "last.pt"), data["outside"])
         scores = dict(zip(jobs, pool.map(lambda job: evaluate(*job), jobs.values()), strict=True))
     total_s = time.perf_counter() - began
+    scores["fov_blind_floor"] = fov_blind_floor([data["heldout"]])
+    scores["scale_floors"] = scale_floors(init, [data["heldout"]])
     report(scores, {"data": data_s, "stage1": s1_s, **{f"stage2 {k}": v for k, v in s2_s.items()},
                     "total": total_s})
 
@@ -139,19 +205,24 @@ def report(scores: dict, seconds: dict) -> None:
     def ray(name):
         return scores[name]["ray"]["mae_deg"]
 
-    print("held-out (10 scenes, hFOV 15°–120°)          metric AbsRel   metric δ1   ray MaeDeg   ray Pct3°")
+    print("held-out (10 scenes, hFOV 15°–120°)          metric AbsRel   metric δ1   ray MaeDeg   ray Pct3°   hFOV err")
     s1 = scores["stage1"]
     print(f"  Stage 1, relative points as they are        {'':>13} {'':>11} {s1['ray']['mae_deg']:10.2f}° "
-          f"{100 * s1['ray']['pct_3deg']:9.1f}%")
+          f"{100 * s1['ray']['pct_3deg']:9.1f}% {s1['fov']['mae_deg']:9.1f}°")
     print(f"  Stage 1, after the z-shift recovery         {'':>13} {'':>11} {s1['ray_recovered']['mae_deg']:10.2f}° "
           f"{100 * s1['ray_recovered']['pct_3deg']:9.1f}%")
+    floor, fov = scores["fov_blind_floor"]
+    print(f"  any FOV-blind camera (best: hFOV {fov:.1f}°)     {'':>13} {'':>11} {floor:10.2f}°")
+    blind, own = scores["scale_floors"]
+    print(f"  Stage-1 map × the best single scale         {blind:13.3f}   (blind to each scene's size)")
+    print(f"  Stage-1 map × each image's best scale       {own:13.3f}   (a perfect scale head)")
     rows = [("full@0", "Stage 2 step 0 (ŝ = 1, Δ = 0)"), ("full", "Stage 2 (field + ray), 600 steps"),
             ("no_ray", "  ablation: ray correction off"), ("global", "  ablation: one global scale"),
             ("no_shift@0", "Stage 2 without shift recovery, step 0"), ("no_shift", "  … 600 steps")]
     for key, label in rows:
         s = scores[key]
         print(f"  {label:<42} {s['metric']['abs_rel']:13.3f} {100 * s['metric']['delta1']:10.1f}% "
-              f"{s['ray']['mae_deg']:10.2f}° {100 * s['ray']['pct_3deg']:9.1f}%")
+              f"{s['ray']['mae_deg']:10.2f}° {100 * s['ray']['pct_3deg']:9.1f}% {s['fov']['mae_deg']:9.1f}°")
     print(f"\nfocal band (held-out cameras at hFOV 15°–40° and 80°–120°, outside {NARROW_BAND[0]:.0f}°–"
           f"{NARROW_BAND[1]:.0f}°)   metric AbsRel   metric δ1")
     for key, label in (("narrow@0", "step 0"), ("narrow", f"Stage 2 on the narrow band ({NARROW_BAND[0]:.0f}°–"

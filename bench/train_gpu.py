@@ -71,7 +71,7 @@ def main() -> None:
         resolution, scenes, width, height, tokens, size = "128x96", 24, 64, 48, "[12,12]", "tiny"
         extra = ["loss.global_align_resolution=16", "loss.local_align_resolutions=[8,6,4]",
                  "loss.local_patches=[4,16,32]", "loss.local_min_points=16", "loss.align_anchors=16",
-                 "model.eval_tokens=48", "optim.encoder_freeze_steps=0", "optim.encoder_ramp_steps=0",
+                 "model.eval_tokens=12", "optim.encoder_freeze_steps=0", "optim.encoder_ramp_steps=0",
                  "optim.ema=0.99"]
         limit, anchors, batch = 8, 64, 4
     else:  # the configs' GPU settings: 960×720 crops (≥ the 2500-token grid), MoGe's warm-up, EMA and token schedule

@@ -39,7 +39,8 @@ DEFAULTS: dict = {
         # The crop keeps the principal point at its centre (MoGe's crops keep it centred: the uv map the
         # decoder reads, the z-shift recovery and the ray field all take it there); true = anywhere.
         "random_crop_position": False,
-        "aspect_jitter": [0.9, 1.1],
+        "aspect_jitter": [1.0, 1.0],  # ≠ 1 stretches one axis: fx ≠ fy, which MoGe never trains on
+                                      # (its crops keep square pixels) and no image shows
         "colour": 0.2,
         "blur_prob": 0.1,
         "jpeg_prob": 0.1,

@@ -17,7 +17,8 @@
   makes the relative map P̂ a pinhole camera's (MoGe's ``recover_focal_shift``, not differentiated; ``recover_shift
   = False`` uses P̂ itself). The relative map's shift is free under every relative loss, so its directions are
   off by an arbitrary amount; recovering it first, as MoGe's inference does, gives the ray correction and the
-  scale field a camera-frame map to calibrate.
+  scale field a camera-frame map to calibrate. Its scale is free too: the metric losses reach P̂'s shape and
+  directions but not that scale (`fixed_gauge`), which ŝ carries alone.
 """
 
 from __future__ import annotations
@@ -60,6 +61,15 @@ def apply_delta_to_ray(points: torch.Tensor, delta: torch.Tensor, delta_max: flo
     offset = delta_max * torch.tanh(delta)
     moved = r + offset[..., :1] * b1 + offset[..., 1:] * b2
     return d * F.normalize(moved, dim=-1)
+
+
+def fixed_gauge(points: torch.Tensor) -> torch.Tensor:
+    """The relative map as it is, but with no gradient along its free global scale: P̂ / c · sg(c), c the mean
+    depth of each map. The forward value is P̂ itself; a loss on ŝ·P̂ can still move P̂'s shape and directions,
+    but not trade P̂'s scale against ŝ's — a direction no relative loss sees, along which P̂ and ŝ would otherwise
+    drift together (measured: P̂ shrinking 6× while ŝ grew in 600 CPU steps, ŝ chasing a moving target)."""
+    c = points[..., 2].mean((-2, -1)).abs().clamp_min(1e-12)[..., None, None, None]
+    return points / c * c.detach()
 
 
 class ResidualBlock(nn.Module):
@@ -181,6 +191,6 @@ class GeometryModel(nn.Module):
         if self.recover_shift:
             _, shift = recover_focal_shift(points, mask > 0.5)
         camera = points + F.pad(shift[:, None, None, None], (2, 0)).expand_as(points)
-        corrected = apply_delta_to_ray(camera, raw["delta"], self.delta_max)
+        corrected = apply_delta_to_ray(fixed_gauge(camera), raw["delta"], self.delta_max)
         return {"points": points, "mask": mask, "scale": scale, "delta": raw["delta"], "shift": shift,
                 "points_corrected": corrected, "metric_points": scale[..., None] * corrected}

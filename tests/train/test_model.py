@@ -155,3 +155,19 @@ def test_the_recovered_shift_puts_a_shifted_pinhole_map_back_in_the_camera_frame
         focal, t = recover_focal_shift(relative, torch.ones(1, h, w, dtype=torch.bool))
         assert t.item() * 3 == pytest.approx(shift, abs=1e-5)
         assert focal.item() == pytest.approx(50 / (math.hypot(w, h) / 2), rel=1e-5)  # f over the half diagonal
+
+
+def test_the_metric_losses_cannot_trade_the_relative_maps_scale_against_the_scale_field():
+    """ŝ·P̂ is unchanged by P̂ → λP̂, ŝ → ŝ/λ, and no relative loss sees λ: left free, P̂ and ŝ drift along it. The
+    metric path passes P̂ through `fixed_gauge`: the same values, no gradient along P̂'s global scale."""
+    from train.model import fixed_gauge
+
+    torch.manual_seed(0)
+    points = (torch.rand(2, 6, 8, 3) + torch.tensor([0.0, 0.0, 1.0])).requires_grad_()
+    gauged = fixed_gauge(points)
+    assert torch.allclose(gauged, points, rtol=1e-6)
+    target = torch.rand(2, 6, 8, 3) * 5
+    ((3.0 * gauged - target).abs().sum()).backward()
+    along_scale = (points.grad * points).sum((1, 2, 3))  # d/dλ of the loss at P̂ → λP̂
+    assert along_scale.abs().max() < 1e-4 * points.grad.abs().sum()
+    assert points.grad.abs().sum() > 1  # shape and directions still learn

@@ -20,7 +20,7 @@ from train.train import main as train_main  # noqa: E402
 # samples, no encoder freeze (the tiny encoder starts random: there are no pretrained features to protect) and a
 # short EMA; a few steps per second on 2 cores.
 TINY = ["model.size=tiny", "data.width=64", "data.height=48", "data.batch_size=4", "data.workers=1",
-        "model.tokens=[12,12]", "model.eval_tokens=48", "loss.global_align_resolution=16",
+        "model.tokens=[12,12]", "model.eval_tokens=12", "loss.global_align_resolution=16",
         "loss.local_align_resolutions=[8,6,4]", "loss.local_patches=[4,16,32]", "loss.local_min_points=16",
         "loss.align_anchors=16", "optim.encoder_freeze_steps=0", "optim.encoder_ramp_steps=0", "optim.ema=0.99"]
 STAGE1 = os.path.join(REPO, "train", "configs", "stage1.toml")
@@ -167,7 +167,7 @@ def test_stage2_from_the_stage1_checkpoint_lowers_metric_abs_rel(corpus, stage1,
     out = tmp_path / "stage2"
     code = train_main(["--config", STAGE2, "--out", str(out), *_sets(
         f"data.runs={corpus / 'train'}", f"init_from={stage1 / 'last.pt'}", "max_steps=300", "log_every=100",
-        "ckpt_every=300", "optim.lr_encoder=1e-4", "optim.lr_decoder=1e-3", "optim.lr_fields=1e-2")])
+        "ckpt_every=300", "optim.lr_encoder=1e-4", "optim.lr_decoder=3e-4", "optim.lr_fields=3e-3")])
     assert code == 0
     run = subprocess.run([sys.executable, "-m", "train.eval", "--checkpoint", str(out / "ckpt-0.pt"), "--runs",
                           str(corpus / "heldout"), "--anchors", "64"], capture_output=True, text=True, cwd=REPO,
