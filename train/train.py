@@ -29,6 +29,7 @@ from train import config as config_module
 from train.data import make_loader, make_stream, to_device
 from train.losses import metric_losses, relative_losses, total_loss
 from train.model import GeometryModel
+from train.vit import PretrainedError
 
 # Weights a Stage-1 checkpoint may lack or have in another form: the Stage-2 heads (``model.scale`` field/global).
 STAGE2_PREFIXES = ("heads.scale.", "heads.delta.", "scale_mlp.")
@@ -179,7 +180,6 @@ def load_checkpoint(path: str) -> dict:
 
 def _unwrap(model):
     return model.module if hasattr(model, "module") else model
-
 
 
 def _resume_differences(saved: dict, cfg: dict) -> list[str]:
@@ -351,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
         if not cfg["data"]["runs"]:
             raise config_module.ConfigError("data.runs is empty: --set data.runs=RUN[,RUN…]")
         summary = train(cfg, args.out)
-    except (config_module.ConfigError, StreamError) as exc:
+    except (config_module.ConfigError, StreamError, PretrainedError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if int(os.environ.get("RANK", "0")) == 0:
