@@ -83,8 +83,8 @@ def load_model(checkpoint: str, device: str = "auto"):
 
 def score_sample(out: dict, batch: dict, stage2: bool, anchors: int = 0) -> dict:
     """The metrics of one evaluated sample (batch of 1): {"relative": (AbsRel, δ1)}, and for a metric sample
-    "metric" (Stage 2), "ray" and, for Stage 1, "ray_recovered" (MaeDeg, Pct3°). A non-metric sample has no ray
-    score: its relative map's shift, and so its directions, are free."""
+    "metric" (Stage 2), "ray" and, for Stage 1, "ray_recovered" (MaeDeg, Pct3°), and "fov" (|error|, error in
+    degrees). A non-metric sample has none of these: its relative map's shift, and so its directions, are free."""
     valid, gt = batch["valid"][0], batch["depth"][0].float()
     scores = {"relative": depth_metrics(align_relative_depth(out["points"][0, ..., 2], gt, valid, anchors=anchors),
                                         gt, valid)}
