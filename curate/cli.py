@@ -235,45 +235,75 @@ def focal(runs, benchmarks, benchmark_dirs, benchmark_view, target, mix, clip, e
 @click.option("--weights", default=None, help="Target shares per group, comma-separated, in group order "
               "(runs as given; sources and focal bins sorted). Default: natural (focal: weights.parquet).")
 @click.option("--by", default="run", show_default=True, help="Group by run | source | focal (bin).")
-@click.option("--count", type=int, default=20, show_default=True, help="How many samples to print.")
+@click.option("--count", type=int, default=None, help="How many samples to stream [default: 20; with --check, "
+              "the whole epoch].")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--epoch", type=int, default=0, show_default=True)
 @click.option("--rank", type=int, default=0, show_default=True)
 @click.option("--world", type=int, default=1, show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="One JSON object per sample, then a summary object.")
-def stream(runs, weights, by, count, seed, epoch, rank, world, as_json) -> None:
-    """Print the samples training would see, in order, and the realised vs target proportions."""
+@click.option("--check", is_flag=True, help="Decode and verify (crc32) every sample streamed; print only the "
+              "damaged ones, by key and shard; exit 1 if there are any.")
+@click.option("--set", "sets", multiple=True, metavar="stream.KEY=VALUE", help="A stream option: stream."
+              "block_shards, max_open, prefetch, cache_dir, cache_bytes, verify (repeatable).")
+def stream(runs, weights, by, count, seed, epoch, rank, world, as_json, check, sets) -> None:
+    """Print the samples training would see, in order, and the realised vs target proportions; a sample whose
+    bytes are missing (deleted or truncated shard) is named as damaged instead, and the exit code is 1."""
     import json as json_module
+    import warnings
     from collections import Counter
 
-    from sharding.stream import Stream, StreamError
+    from sharding.stream import CatalogueError, Stream, StreamError, StreamOptions
 
+    if count is None:
+        count = None if check else 20
     try:
         shares = [float(w) for w in weights.split(",")] if weights else None
         st = Stream(list(runs), by=by, weights=shares, seed=seed, rank=rank, world=world, batch_size=1,
-                    decode=False, epoch_size=max(count * world, 1))
+                    decode=check, epoch_size=max(count * world, 1) if count is not None else None,
+                    options=StreamOptions.from_sets(sets))
+    except CatalogueError as exc:
+        raise click.ClickException(str(exc)) from None
     except (StreamError, ValueError) as exc:
         raise click.UsageError(str(exc)) from None
     st.set_epoch(epoch)
     group_of = {"run": "run", "source": "source", "focal": "focal_bin"}[by]
     seen: Counter = Counter()
-    for n, item in enumerate(st):
-        if n >= count:
-            break
-        seen[str(item[group_of])] += 1
-        if as_json:
-            click.echo(json_module.dumps(item))
-        else:
-            click.echo(f"{item['position']:>8} {item['key']}  [{item[group_of]}]")
+    streamed = reported = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # each damaged sample is printed below
+        for _, samples in st.batches():
+            streamed += 1
+            for item in samples:
+                seen[str(item[group_of])] += 1
+                if check:
+                    continue
+                if as_json:
+                    click.echo(json_module.dumps(item))
+                else:
+                    click.echo(f"{item['position']:>8} {item['key']}  [{item[group_of]}]")
+            for error in st.errors[reported:]:
+                if as_json:
+                    click.echo(json_module.dumps({"damaged": error["key"], "shard": error["shard"],
+                                                  "error": error["error"]}))
+                else:
+                    click.echo(f"DAMAGED {error['key']} in {error['shard']}: {error['error']}")
+            reported = len(st.errors)
+    st.close()
     total = sum(seen.values())
     summary = {name: {"target": float(share), "realised": seen.get(name, 0) / max(total, 1), "count": seen.get(name, 0)}
                for name, share in zip(st.group_names, st.shares, strict=True)}
+    damaged = len(st.errors)
     if as_json:
-        click.echo(json_module.dumps({"summary": summary, "samples": total, "by": by, "seed": seed, "epoch": epoch}))
+        click.echo(json_module.dumps({"summary": summary, "samples": total, "streamed": streamed, "damaged": damaged,
+                                      "checked": check, "by": by, "seed": seed, "epoch": epoch}))
     else:
-        click.echo(f"\n{total} samples, by {by}:")
+        verb = "checked (decoded, crc32)" if check else "listed"
+        click.echo(f"\n{streamed} samples {verb}: {total} intact, {damaged} damaged; by {by}:")
         for name, entry in summary.items():
             click.echo(f"  {name}: target {entry['target']:.3f}, realised {entry['realised']:.3f} ({entry['count']})")
+    if damaged:
+        sys.exit(1)
 
 
 @main.command(cls=ListingCommand)

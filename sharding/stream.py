@@ -1,8 +1,8 @@
-"""Streaming runs into training: exact weighted mixing, a deterministic order, exact resume, safe decoding.
+"""Streaming runs into training: exact weighted mixing, a deterministic shard-local order, exact resume, checked
+decoding, from a local disk or object storage.
 
-The sample table comes from the runs' manifests (kept rows only, so keys dropped by a later ``curate filter``
-are skipped), each row locating its sample in a shard by byte offset: any sample can be read alone, so every
-rank and DataLoader worker reads only its own samples.
+The sample table is the runs' catalogue (`sharding.catalogue`: kept rows only, so keys dropped by a later
+``curate filter`` are skipped), each row locating its sample in a shard by byte offset, size and crc32.
 
 **Mixing.** Samples are grouped (by run, source, or focal bin) and each group g gets a target share w_g. The
 j-th draw from group g is due at time ``(j + φ_g) / w_g`` (φ_g a seeded phase in [0, 1)); the stream takes draws
@@ -10,115 +10,124 @@ in order of due time. Group g's count over the first n positions is then within 
 over any window of n positions realised counts differ from the target by at most ``2 + 2·G·w_g`` (asserted in
 tests; ≤ 2 in practice). A group smaller than its share repeats, reshuffled each time it is used up.
 
-**Order.** Draw j of group g is sample ``perm[j mod n_g]`` of a permutation seeded by (seed, epoch, g, j div
-n_g). Positions are cut into global batches of ``world × batch_size``; rank r takes its slice of each, and
-DataLoader worker k takes batches k, k + K, …, which is the order in which a DataLoader hands them out. The
-samples consumed after b batches are therefore always positions [0, b·world·batch) whatever the worker count
-(after a resume at batch b, worker k takes b + k, b + k + K, …),
-and ``state_dict()`` is just (epoch, next batch): resuming recomputes nothing but a bisection.
+**Order: shard-local.** Draw j of group g is sample ``j mod n_g`` of the group's cycle ``j div n_g``. A cycle
+takes a seeded permutation of all shards (seeded by (seed, epoch, cycle), so shared by the groups), keeps the
+group's shards in that order, cuts them into shuffle blocks of ``block_shards`` shards, and visits the blocks one
+after another, the group's samples within a block in a seeded random order (Mosaic's ``py1b``/``py1e`` and
+LitData's chunk-wise shuffles are the same idea). With natural shares every group moves through the permuted
+shard list at the same pace, so the whole stream reads from about ``block_shards`` shards per group at a time:
+whole-shard fetches, each shard read once per epoch. *Trade-off*: a stretch of the stream mixes the samples of
+``block_shards`` shards (of each group) rather than of all of them, so what is correlated within a shard (a
+scene, a log) stays correlated within a block; larger blocks mix more but keep more shards live (each one cached
+whole and held among ``max_open``). ``block_shards=0`` is the full shuffle: one block of all shards.
+``bench/loader_throughput.py`` measures both (neighbouring samples from one scene, per block size).
 
-**Decoding** goes through `sharding.format` only; a sample that cannot be read (truncated or corrupt shard,
-unknown member) is reported in ``errors`` and skipped, and the rest of its shard is skipped without reading;
-``on_error="raise"`` raises instead.
+**Ranks and workers.** Positions are cut into global batches of ``world × batch_size``; rank r takes its slice of
+each, and DataLoader worker k takes batches k, k + K, …, which is the order in which a DataLoader hands them out.
+The samples consumed after b batches are therefore always positions [0, b·world·batch) whatever the worker count
+(after a resume at batch b, worker k takes b + k, b + k + K, …), and ``state_dict()`` is just (epoch, next
+batch): resuming recomputes nothing but a bisection.
+
+**Reading** (`sharding.shard_io`, made in each process after a fork): local shards in place; remote shards whole,
+prefetched in the order this worker will need them into a shared, byte-limited cache (``cache_dir``,
+``cache_bytes``), through at most ``max_open`` open shards per worker. Memory per worker does not grow with the
+corpus beyond the catalogue, which forked workers share.
+
+**Checking and decoding.** Each sample's bytes are checked against the manifest's ``crc32`` (runs made before it
+existed have none and are read unchecked), then decoded through `sharding.format` only. A damaged sample (flipped
+bytes, a truncated or deleted shard, an unknown member) is reported in ``errors`` by key and shard and skipped,
+its neighbours unaffected (a shard that cannot be opened at all is not asked for again); ``on_error="raise"``
+raises instead. With ``decode=False`` (listing only) a sample is still checked to lie within its shard as stored.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import tempfile
 import warnings
+import zlib
+from collections import OrderedDict, deque
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, fields
 
 import numpy as np
 
-from curate.geometry import focal_bin_index
+from sharding.catalogue import NO_CRC, Catalogue, CatalogueError, load_catalogue
 from sharding.format import ShardFormatError, decode_sample, parse_members, split_member_name
+from sharding.shard_io import ShardReader
 
 GROUPINGS = ("run", "source", "focal")
-_DRAW_BLOCK = 4096
 ON_ERROR = ("skip", "raise")
+_DRAW_BLOCK = 4096
+_LOOKAHEAD_SAMPLES = 16384
+__all__ = ["Catalogue", "CatalogueError", "Schedule", "Stream", "StreamError", "StreamOptions", "load_catalogue"]
 
 
 class StreamError(ValueError):
     pass
 
 
-# ------------------------------------------------------------------------------------------------ catalogue
+@dataclass(frozen=True)
+class StreamOptions:
+    """How a stream reads: the ``stream.*`` keys. Only ``block_shards`` changes the order.
+
+    - ``block_shards``: shards per shuffle block (0 = full shuffle); see the module docstring.
+    - ``max_open``: shards open at once per process (held cached copies and fetches in flight included).
+    - ``prefetch``: concurrent whole-shard downloads per process (object storage only).
+    - ``cache_dir``: where remote shards are cached; processes naming one directory share it. Default
+      ``$CURATE_STREAM_CACHE``, else ``<tmp>/curate-stream-cache-<uid>``.
+    - ``cache_bytes``: the cache's byte limit (complete shards and downloads in flight).
+    - ``verify``: check each sample's crc32 before decoding.
+    """
+
+    block_shards: int = 4
+    max_open: int = 16
+    prefetch: int = 4
+    cache_dir: str = ""
+    cache_bytes: int = 16 << 30
+    verify: bool = True
+
+    def __post_init__(self) -> None:
+        least = {"block_shards": 0, "max_open": 1, "prefetch": 1, "cache_bytes": 1}
+        for name, low in least.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise StreamError(f"stream.{name}={value!r}: an integer ≥ {low}")
+        if not isinstance(self.verify, bool):
+            raise StreamError(f"stream.verify={self.verify!r}: true or false")
+        if not isinstance(self.cache_dir, str):
+            raise StreamError(f"stream.cache_dir={self.cache_dir!r}: a directory path")
+
+    def cache_directory(self) -> str:
+        return (self.cache_dir or os.environ.get("CURATE_STREAM_CACHE")
+                or os.path.join(tempfile.gettempdir(), f"curate-stream-cache-{os.getuid()}"))
+
+    @classmethod
+    def from_sets(cls, sets: list[str] | tuple[str, ...]) -> StreamOptions:
+        """Options from ``stream.KEY=VALUE`` strings (``--set`` on the command line)."""
+        defaults = {f.name: f.default for f in fields(cls)}
+        values = {}
+        for item in sets:
+            key, sep, text = item.partition("=")
+            name = key.strip().removeprefix("stream.")
+            if not sep or not key.strip().startswith("stream.") or name not in defaults:
+                raise StreamError(f"--set {item!r}: allowed keys: {', '.join('stream.' + n for n in defaults)}")
+            values[name] = _parse(name, text.strip(), defaults[name])
+        return cls(**values)
 
 
-def _filesystem(url: str):
-    import fsspec
-
-    return fsspec.core.url_to_fs(url)
-
-
-@dataclass
-class Catalogue:
-    runs: list[str]
-    shard_paths: list[str]
-    shard: np.ndarray
-    offset: np.ndarray
-    size: np.ndarray
-    key: np.ndarray
-    run: np.ndarray
-    source: np.ndarray
-    focal_bin: np.ndarray
-    weight: np.ndarray
-    filesystems: list = field(default_factory=list)
-
-    def __len__(self) -> int:
-        return len(self.key)
-
-
-def _run_root(run: str) -> str:
-    return run[: -len("/index.json")] if run.endswith("index.json") else run.rstrip("/")
-
-
-def _read_run(run: str):
-    import pyarrow as pa
-    import pyarrow.compute as pc
-    import pyarrow.parquet as pq
-
-    fs, root = _filesystem(_run_root(run))
-    paths = sorted(fs.glob(f"{root}/manifests/*.parquet"))
-    if not paths:
-        raise StreamError(f"{run}: no manifests (is it a curate run directory?)")
-    columns = ["key", "source", "status", "shard", "offset", "size", "fx_norm"]
-    table = pa.concat_tables([pq.read_table(p, columns=columns, filesystem=fs) for p in paths])
-    keep = pc.and_(pc.equal(table["status"], "kept"), pc.is_valid(table["offset"]))
-    table = table.filter(keep).sort_by("key")
-    weights = None
-    if fs.exists(f"{root}/weights.parquet"):
-        w = pq.read_table(f"{root}/weights.parquet", filesystem=fs)
-        lookup = dict(zip(w["key"].to_pylist(), w["weight"].to_pylist(), strict=True))
-        weights = np.array([lookup.get(k, 0.0) for k in table["key"].to_pylist()], np.float64)
-    return fs, root, table, weights
-
-
-def load_catalogue(runs: list[str]) -> Catalogue:
-    """The kept samples of the runs (local paths or fsspec URLs of run directories or their index.json)."""
-    parts, shard_paths, shard_ids, shard_fs = [], [], {}, []
-    for run_index, run in enumerate(runs):
-        fs, root, table, weights = _read_run(run)
-        names = table["shard"].to_pylist()
-        ids = np.empty(len(names), np.int32)
-        for i, name in enumerate(names):
-            path = f"{root}/shards/{name}"
-            if path not in shard_ids:
-                shard_ids[path] = len(shard_paths)
-                shard_paths.append(path)
-                shard_fs.append(fs)
-            ids[i] = shard_ids[path]
-        fx_norm = table["fx_norm"].to_numpy(zero_copy_only=False).astype(np.float64)
-        parts.append(dict(
-            shard=ids, offset=table["offset"].to_numpy().astype(np.int64),
-            size=table["size"].to_numpy().astype(np.int64),
-            key=np.array(table["key"].to_pylist(), object), run=np.full(len(ids), run_index, np.int16),
-            source=np.array(table["source"].to_pylist(), object), focal_bin=focal_bin_index(fx_norm).astype(np.int16),
-            weight=weights if weights is not None else np.ones(len(ids))))
-    merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    return Catalogue(list(runs), shard_paths, filesystems=shard_fs, **merged)
+def _parse(name: str, text: str, default):
+    if isinstance(default, bool):
+        if text.lower() not in ("true", "false", "1", "0"):
+            raise StreamError(f"stream.{name}={text!r}: true or false")
+        return text.lower() in ("true", "1")
+    if isinstance(default, int):
+        try:
+            return int(float(text)) if text.replace(".", "", 1).replace("e", "", 1).isdigit() else int(text)
+        except ValueError:
+            raise StreamError(f"stream.{name}={text!r}: an integer") from None
+    return text
 
 
 # ------------------------------------------------------------------------------------------------- schedule
@@ -156,34 +165,183 @@ class Schedule:
         return groups[order], numbers[order]
 
 
+# ---------------------------------------------------------------------------------------------------- order
+
+
+class _LRU(OrderedDict):
+    """A small cache that forgets its least recently used entry beyond ``size`` entries."""
+
+    def __init__(self, size: int) -> None:
+        super().__init__()
+        self.size = size
+
+    def get_or_make(self, key, make: Callable):
+        if key in self:
+            self.move_to_end(key)
+            return self[key]
+        value = self[key] = make()
+        while len(self) > self.size:
+            self.popitem(last=False)
+        return value
+
+
+@dataclass
+class _Group:
+    """A group's samples (catalogue rows, ascending, so grouped by shard) and its runs of rows per shard."""
+
+    members: np.ndarray     # int64 rows
+    shards: np.ndarray      # the shards holding its samples, ascending
+    starts: np.ndarray      # index in ``members`` of each shard's first sample
+    counts: np.ndarray      # samples in each shard
+
+    @classmethod
+    def of(cls, members: np.ndarray, shard_of_row: np.ndarray) -> _Group:
+        shards, starts, counts = np.unique(shard_of_row[members], return_index=True, return_counts=True)
+        return cls(members.astype(np.int64), shards, starts.astype(np.int64), counts.astype(np.int64))
+
+
+class ShardLocalOrder:
+    """Which catalogue row each group's draw j is (see "Order" in the module docstring); memory O(shards) per
+    cycle and O(block) per shuffle block, whatever the corpus size (``block_shards=0``: O(group) per cycle)."""
+
+    def __init__(self, groups: list[_Group], num_shards: int, block_shards: int, seed: int, epoch: int) -> None:
+        self.groups, self.num_shards, self.block_shards = groups, num_shards, block_shards
+        self.seed, self.epoch = seed, epoch
+        self._ranks = _LRU(4)
+        self._cycles = _LRU(4 * len(groups) + 8)
+        self._blocks = _LRU(4 * len(groups) + 8)
+
+    def rows(self, group: int, draws: np.ndarray) -> np.ndarray:
+        """Rows of draws (numbers ≥ 0) of one group."""
+        n = len(self.groups[group].members)
+        cycles, within = np.divmod(draws, n)
+        rows = np.empty(len(draws), np.int64)
+        for cycle in np.unique(cycles):
+            chosen = cycles == cycle
+            rows[chosen] = self._rows_in_cycle(group, int(cycle), within[chosen])
+        return rows
+
+    def _shard_rank(self, cycle: int) -> np.ndarray:
+        def make():
+            order = np.random.default_rng([self.seed, self.epoch, cycle, 11]).permutation(self.num_shards)
+            rank = np.empty(self.num_shards, np.int64)
+            rank[order] = np.arange(self.num_shards)
+            return rank
+
+        return self._ranks.get_or_make(cycle, make)
+
+    def _cycle(self, group: int, cycle: int) -> tuple[np.ndarray, np.ndarray]:
+        """(the group's shard runs in this cycle's order, their cumulative sample counts from 0)."""
+        def make():
+            g = self.groups[group]
+            order = np.argsort(self._shard_rank(cycle)[g.shards], kind="stable")
+            return order, np.concatenate([[0], np.cumsum(g.counts[order])])
+
+        return self._cycles.get_or_make((group, cycle), make)
+
+    def _rows_in_cycle(self, group: int, cycle: int, within: np.ndarray) -> np.ndarray:
+        g = self.groups[group]
+        order, cumulative = self._cycle(group, cycle)
+        per_block = self.block_shards or len(order)
+        block_of = (np.searchsorted(cumulative, within, side="right") - 1) // per_block
+        index = np.empty(len(within), np.int64)
+        for block in np.unique(block_of):
+            chosen = block_of == block
+            lo = cumulative[block * per_block]
+            hi = cumulative[min((block + 1) * per_block, len(order))]
+            perm = self._blocks.get_or_make((group, cycle, int(block)), lambda b=int(block), n=int(hi - lo):
+                                            np.random.default_rng([self.seed, self.epoch, group, cycle, b, 5])
+                                            .permutation(n))
+            index[chosen] = lo + perm[within[chosen] - lo]
+        run = np.searchsorted(cumulative, index, side="right") - 1
+        return g.members[g.starts[order[run]] + (index - cumulative[run])]
+
+
+class _Lookahead:
+    """A worker's next batches with their rows, computed far enough ahead to name the next ``window`` shards it
+    will read (in order of first use), so they can be fetched before they are needed."""
+
+    def __init__(self, planned: Iterator[tuple[int, np.ndarray]], rows_of: Callable, shard_of_row: np.ndarray,
+                 window: int) -> None:
+        self.planned, self.rows_of, self.shard_of_row, self.window = planned, rows_of, shard_of_row, window
+        self.queue: deque = deque()
+        self.live: OrderedDict[int, int] = OrderedDict()  # shard → samples queued, in order of first appearance
+        self.queued = 0
+
+    def __iter__(self) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+        while True:
+            self._fill()
+            if not self.queue:
+                return
+            yield self.queue[0]
+            _, _, rows = self.queue.popleft()
+            self.queued -= len(rows)
+            for shard in self.shard_of_row[rows].tolist():
+                left = self.live[shard] - 1
+                if left:
+                    self.live[shard] = left
+                else:
+                    del self.live[shard]
+
+    def upcoming(self) -> list[int]:
+        return list(self.live)[: self.window]
+
+    def _fill(self) -> None:
+        while not self.queue or (len(self.live) < self.window and self.queued < _LOOKAHEAD_SAMPLES):
+            item = next(self.planned, None)
+            if item is None:
+                return
+            batch, positions = item
+            rows = self.rows_of(positions)
+            self.queue.append((batch, positions, rows))
+            self.queued += len(rows)
+            for shard in self.shard_of_row[rows].tolist():
+                self.live[shard] = self.live.get(shard, 0) + 1
+
+
 # --------------------------------------------------------------------------------------------------- stream
 
 
 class Stream:
-    """Decoded samples of one or several runs for one rank, batch by batch (no torch needed)."""
+    """Decoded samples of one or several runs for one rank, batch by batch (no torch needed).
+
+    ``block_shards``, ``max_open``, ``prefetch``, ``cache_dir``, ``cache_bytes`` and ``verify`` are the
+    `StreamOptions` (``options=`` takes them whole); ``storage_options`` go to fsspec (e.g. an S3 endpoint)."""
 
     def __init__(self, runs: list[str], *, by: str = "run", weights: list[float] | dict | None = None,
                  seed: int = 0, batch_size: int = 1, rank: int = 0, world: int = 1, epoch_size: int | None = None,
-                 on_error: str = "skip", augment: Callable | None = None, decode: bool = True) -> None:
+                 on_error: str = "skip", augment: Callable | None = None, decode: bool = True,
+                 options: StreamOptions | None = None, storage_options: dict | None = None, **option_values) -> None:
         if by not in GROUPINGS:
             raise StreamError(f"by={by!r}: choose one of {', '.join(GROUPINGS)}")
         if on_error not in ON_ERROR:
             raise StreamError(f"on_error={on_error!r}: choose one of {', '.join(ON_ERROR)}")
         if not 0 <= rank < world or batch_size < 1:
             raise StreamError(f"need 0 ≤ rank < world and batch_size ≥ 1 (rank {rank}, world {world})")
-        self.catalogue = load_catalogue(runs)
+        known = {f.name for f in fields(StreamOptions)}
+        if set(option_values) - known:
+            raise StreamError(f"unknown option(s) {sorted(set(option_values) - known)}; allowed: {sorted(known)}")
+        base = options or StreamOptions()
+        self.options = StreamOptions(**{**{f.name: getattr(base, f.name) for f in fields(base)}, **option_values})
+        self.storage_options = storage_options
+        self.catalogue = load_catalogue(list(runs), storage_options)
         if not len(self.catalogue):
             raise StreamError(f"no kept samples in {', '.join(runs)}")
         self.by, self.seed, self.batch_size, self.rank, self.world = by, seed, batch_size, rank, world
         self.on_error, self.augment, self.decode = on_error, augment, decode
         self.group_names, self.members, self.shares = self._groups(weights)
+        self._group_shards = [_Group.of(m, self.catalogue.shard) for m in self.members]
         self.epoch_size = epoch_size or len(self.catalogue)
         self.epoch, self.next_batch = 0, 0
         self.errors: list[dict] = []
-        self._bad_shards: set[int] = set()
-        self._files: dict[int, object] = {}
-        self._perms: dict[tuple[int, int], np.ndarray] = {}
+        self._bad_shards: dict[int, Exception] = {}
+        self._warned: set[int] = set()
         self._draw_blocks: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._order: ShardLocalOrder | None = None
+        self._io: ShardReader | None = None
+
+    def __getstate__(self) -> dict:  # a spawned DataLoader worker makes its own reader
+        return {**self.__dict__, "_io": None}
 
     # ---------------------------------------------------------------------------------------------- groups
 
@@ -192,12 +350,14 @@ class Stream:
         if self.by == "run":
             labels, names = cat.run.astype(np.int64), list(cat.runs)
         elif self.by == "source":
-            names = sorted(set(cat.source.tolist()))
-            labels = np.searchsorted(np.array(names, object), cat.source)
+            labels, names = cat.source.astype(np.int64), list(cat.source_names)
+            present = sorted(set(np.unique(labels).tolist()))
+            names = [names[i] for i in present]
+            labels = np.searchsorted(np.array(present), labels)
         else:
             names = sorted(set(cat.focal_bin.tolist()))
             labels = np.searchsorted(np.array(names), cat.focal_bin)
-        members = [np.nonzero(labels == g)[0] for g in range(len(names))]
+        members = [np.flatnonzero(labels == g) for g in range(len(names))]
         if weights is None:  # natural shares; per-sample weights (weights.parquet) when grouping by focal bin
             shares = np.array([cat.weight[m].sum() if self.by == "focal" else len(m) for m in members], np.float64)
         elif isinstance(weights, dict):
@@ -217,13 +377,20 @@ class Stream:
         phases = np.random.default_rng([self.seed, self.epoch, 7]).random(len(self.shares))
         return Schedule(self.shares, phases)
 
+    def order(self) -> ShardLocalOrder:
+        if self._order is None or self._order.epoch != self.epoch:
+            self._order = ShardLocalOrder(self._group_shards, self.catalogue.num_shards, self.options.block_shards,
+                                          self.seed, self.epoch)
+        return self._order
+
     def rows_at(self, positions: np.ndarray, schedule: Schedule | None = None) -> np.ndarray:
         """Catalogue rows at consecutive global positions."""
         groups, numbers = self._draws(int(positions[0]), len(positions), schedule or self.schedule())
         rows = np.empty(len(groups), np.int64)
-        for i, (g, j) in enumerate(zip(groups, numbers, strict=True)):
-            n = len(self.members[g])
-            rows[i] = self.members[g][self._perm(int(g), int(j // n))[j % n]]
+        order = self.order()
+        for g in np.unique(groups):
+            chosen = groups == g
+            rows[chosen] = order.rows(int(g), numbers[chosen])
         return rows
 
     def _draws(self, start: int, n: int, schedule: Schedule) -> tuple[np.ndarray, np.ndarray]:
@@ -243,15 +410,6 @@ class Stream:
         offset = start - first * block
         return groups[offset:offset + n], numbers[offset:offset + n]
 
-    def _perm(self, group: int, cycle: int) -> np.ndarray:
-        key = (group, cycle)
-        if key not in self._perms:
-            if len(self._perms) > 64:
-                self._perms.clear()
-            rng = np.random.default_rng([self.seed, self.epoch, group, cycle])
-            self._perms[key] = rng.permutation(len(self.members[group]))
-        return self._perms[key]
-
     # ---------------------------------------------------------------------------------------------- batches
 
     def __len__(self) -> int:
@@ -264,64 +422,89 @@ class Stream:
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch, self.next_batch = epoch, 0
-        self._perms.clear()
 
     def state_dict(self) -> dict:
         return {"epoch": self.epoch, "next_batch": self.next_batch, "seed": self.seed, "by": self.by,
-                "groups": self.group_names, "shares": self.shares.tolist()}
+                "block_shards": self.options.block_shards, "groups": self.group_names,
+                "shares": self.shares.tolist()}
 
     def load_state_dict(self, state: dict) -> None:
-        for name in ("seed", "by"):
-            if state[name] != getattr(self, name):
-                raise StreamError(f"state was saved with {name}={state[name]!r}, "
-                                  f"this stream has {getattr(self, name)!r}")
+        mine = {"seed": self.seed, "by": self.by, "block_shards": self.options.block_shards}
+        for name, value in mine.items():
+            if name in state and state[name] != value:
+                raise StreamError(f"state was saved with {name}={state[name]!r}, this stream has {value!r}")
         self.epoch, self.next_batch = state["epoch"], state["next_batch"]
-        self._perms.clear()
 
     def batches(self, worker: int = 0, num_workers: int = 1) -> Iterator[tuple[int, list[dict]]]:
         """(batch index, samples) of this rank from ``next_batch`` on, for one of ``num_workers`` workers."""
         schedule = self.schedule()
-        first = self.next_batch
-        for batch in range(first + worker, len(self), num_workers):  # the DataLoader asks worker 0 first
-            rows = self.rows_at(self.positions(batch), schedule)
-            samples = [s for s in (self._sample(row, pos) for row, pos in zip(rows, self.positions(batch),
-                                                                              strict=True)) if s is not None]
-            if num_workers == 1:
-                self.next_batch = batch + 1
-            yield batch, samples
+        reader = self._reader()
+        prefetch = self.decode and not all(reader.is_local(int(s)) for s in self._first_shard_per_run())
+        planned = ((b, self.positions(b)) for b in range(self.next_batch + worker, len(self), num_workers))
+        ahead = _Lookahead(planned, lambda p: self.rows_at(p, schedule), self.catalogue.shard,
+                           self.options.max_open if prefetch else 0)
+        try:
+            for batch, positions, rows in ahead:  # the DataLoader asks worker 0 first
+                if prefetch:
+                    reader.want(ahead.upcoming())
+                samples = [s for s in (self._sample(int(row), int(pos)) for row, pos in zip(rows, positions,
+                                                                                           strict=True))
+                           if s is not None]
+                if num_workers == 1:
+                    self.next_batch = batch + 1
+                yield batch, samples
+        finally:
+            reader.release()
 
     def __iter__(self) -> Iterator[dict]:
         for _, samples in self.batches():
             yield from samples
 
+    def _first_shard_per_run(self) -> list[int]:
+        runs = self.catalogue.shard_run
+        return [int(np.argmax(runs == r)) for r in np.unique(runs)]
+
     # --------------------------------------------------------------------------------------------- reading
 
     def read_row(self, row: int) -> dict | None:
         """The decoded (and augmented, if set) sample at one catalogue row, outside the mixing order: for
-        evaluation, which visits every sample once. None if its shard cannot be read (see ``errors``)."""
+        evaluation, which visits every sample once. None if it cannot be read (see ``errors``)."""
         return self._sample(row, row)
 
     def describe(self, row: int, position: int) -> dict:
         cat = self.catalogue
-        return {"key": cat.key[row], "run": cat.runs[cat.run[row]], "source": cat.source[row],
+        return {"key": cat.key_of(row), "run": cat.runs[cat.run[row]], "source": cat.source_names[cat.source[row]],
                 "focal_bin": int(cat.focal_bin[row]), "position": int(position)}
+
+    def io_stats(self) -> dict:
+        """This process's reads: fetches and bytes of whole shards, ranged requests, open shard handles."""
+        reader = self._reader()
+        return {**reader.stats, "open_handles": reader.open_handles()}
+
+    def _reader(self) -> ShardReader:
+        if self._io is None or self._io.pid != os.getpid():  # a forked worker never uses its parent's
+            o = self.options
+            self._io = ShardReader(self.catalogue, max_open=o.max_open, prefetch=o.prefetch,
+                                   cache_dir=o.cache_directory(), cache_bytes=o.cache_bytes,
+                                   storage_options=self.storage_options)
+        return self._io
 
     def _sample(self, row: int, position: int) -> dict | None:
         info = self.describe(row, position)
-        if not self.decode:
-            return info
         shard = int(self.catalogue.shard[row])
-        if shard in self._bad_shards:
-            return None
         try:
+            if shard in self._bad_shards:
+                raise self._bad_shards[shard]
+            if not self.decode:
+                self._check_extent(row, shard)
+                return info
             sample, meta = self._read(row, shard)
         except (ShardFormatError, OSError, ValueError) as exc:
+            if isinstance(exc, OSError):  # missing or unreadable: its other samples fail without asking again
+                self._bad_shards[shard] = exc
             if self.on_error == "raise":
                 raise
-            self._bad_shards.add(shard)
-            report = {"shard": self.catalogue.shard_paths[shard], "key": info["key"], "error": str(exc)}
-            self.errors.append(report)
-            warnings.warn(f"skipping shard {report['shard']} from key {report['key']}: {exc}", stacklevel=2)
+            self._report(info["key"], shard, exc)
             return None
         out = {**info, "rgb": sample.rgb, "depth": sample.depth, "intrinsics": sample.intrinsics,
                "cam_to_world": sample.cam_to_world, "gravity": sample.gravity, "label_type": sample.label_type,
@@ -330,28 +513,43 @@ class Stream:
             out = self.augment(out, np.random.default_rng([self.seed, self.epoch, position, 1]))
         return out  # masks are the depth's own codes: valid = finite, sky = +inf (the collate stacks them)
 
+    def _report(self, key: str, shard: int, exc: Exception) -> None:
+        url = self.catalogue.shard_url(shard)
+        problem = "the shard is missing" if isinstance(exc, FileNotFoundError) else str(exc).removeprefix(f"{url}: ")
+        self.errors.append({"shard": url, "key": key, "error": problem})
+        if shard not in self._warned:
+            self._warned.add(shard)
+            warnings.warn(f"skipping damaged sample {key} of shard {url}: {problem} (any more in this shard are only "
+                          "listed in Stream.errors)", stacklevel=3)
+
+    def _check_extent(self, row: int, shard: int) -> None:
+        cat = self.catalogue
+        end = int(cat.offset[row] + cat.size[row])
+        stored = self._reader().size(shard)
+        if stored < end:
+            raise ShardFormatError(f"{cat.shard_url(shard)}: truncated: {cat.key_of(row)} needs bytes up to {end}, "
+                                   f"the shard has {stored}")
+
     def _read(self, row: int, shard: int):
         cat = self.catalogue
-        handle = self._files.get(shard)
-        if handle is None:
-            from fsspec.implementations.local import LocalFileSystem
-
-            opener = open if isinstance(cat.filesystems[shard], LocalFileSystem) else cat.filesystems[shard].open
-            handle = self._files[shard] = opener(cat.shard_paths[shard], "rb")
-        handle.seek(int(cat.offset[row]))
-        data = handle.read(int(cat.size[row]))
-        if len(data) != cat.size[row]:
-            raise ShardFormatError(f"{cat.shard_paths[shard]}: truncated: {cat.key[row]} needs {cat.size[row]} "
-                                   f"bytes at {cat.offset[row]}, got {len(data)}")
+        url, key, size = cat.shard_url(shard), cat.key_of(row), int(cat.size[row])
+        data = self._reader().read(shard, int(cat.offset[row]), size)
+        if len(data) != size:
+            raise ShardFormatError(f"{url}: truncated: {key} needs {size} bytes at {cat.offset[row]}, "
+                                   f"got {len(data)}")
+        expected = int(cat.crc32[row])
+        if self.options.verify and expected != NO_CRC and zlib.crc32(data) != expected:
+            self._reader().forget(shard)
+            raise ShardFormatError(f"{url}: {key}: crc32 mismatch: its bytes changed since the run wrote them")
         members = {}
-        for name, payload in parse_members(data, shard=cat.shard_paths[shard]):
-            key, ext = split_member_name(name)
-            if key != cat.key[row]:
-                raise ShardFormatError(f"{cat.shard_paths[shard]}: member {name} at the offset of {cat.key[row]}")
+        for name, payload in parse_members(data, shard=url):
+            member_key, ext = split_member_name(name)
+            if member_key != key:
+                raise ShardFormatError(f"{url}: member {name} at the offset of {key}")
             members[ext] = bytes(payload)
-        return decode_sample(members, shard=os.path.basename(cat.shard_paths[shard]), key=cat.key[row])
+        return decode_sample(members, shard=os.path.basename(url), key=key)
 
     def close(self) -> None:
-        for handle in self._files.values():
-            handle.close()
-        self._files.clear()
+        if self._io is not None and self._io.pid == os.getpid():
+            self._io.close()
+        self._io = None

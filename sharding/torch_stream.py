@@ -6,6 +6,11 @@ which the DataLoader hands them out, so after b batches exactly the first b batc
 whatever K is. Record ``batch["batch_index"]`` of the last batch trained on and resume with
 ``ds.load_state_dict(ds.state_after(batch_index))``. Samples must share one size (augment to a fixed output
 size): the collate stacks, it never pads.
+
+Each worker makes its own filesystems, prefetch threads and file handles (`sharding.shard_io`) after the
+DataLoader forks it, so ``s3://`` and ``gs://`` runs work with any number of workers. In a worker the collate
+writes each stacked tensor straight into shared memory, as torch's own ``default_collate`` does, so handing a
+batch to the main process copies nothing more.
 """
 
 from __future__ import annotations
@@ -17,18 +22,41 @@ from torch.utils.data import IterableDataset, get_worker_info
 from sharding.stream import Stream
 
 
+def _empty(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """An uninitialised tensor, in shared memory when in a DataLoader worker (as ``default_collate`` makes it), so
+    that handing it to the main process copies nothing."""
+    if get_worker_info() is None:
+        return torch.empty(shape, dtype=dtype)
+    like = torch.empty(0, dtype=dtype)
+    storage = like._typed_storage()._new_shared(int(np.prod(shape)), device=like.device)
+    return like.new(storage).resize_(*shape)
+
+
+def _stacked(arrays: list[np.ndarray], dtype: torch.dtype, channels_first: bool = False) -> torch.Tensor:
+    """One B×… tensor of equally shaped arrays (H×W×C → C×H×W when ``channels_first``), each copied once."""
+    shape = arrays[0].shape[2:] + arrays[0].shape[:2] if channels_first else arrays[0].shape
+    out = _empty((len(arrays), *shape), dtype)
+    target = out.numpy()
+    for i, array in enumerate(arrays):
+        target[i] = np.moveaxis(array, 2, 0) if channels_first else array
+    return out
+
+
 def collate(samples: list[dict], batch_index: int) -> dict:
     """Stack a batch: rgb uint8 B×3×H×W, depth float32 B×H×W (NaN unknown, +inf sky), K B×3×3, masks, meta."""
     shapes = {s["depth"].shape for s in samples}
     if len(shapes) > 1:
         raise ValueError(f"samples of different sizes {sorted(shapes)} in one batch: augment to a fixed size")
-    depth = torch.from_numpy(np.stack([s["depth"] for s in samples]))
+    depth = _stacked([s["depth"] for s in samples], torch.float32)
+    valid, sky = _empty(depth.shape, torch.bool), _empty(depth.shape, torch.bool)
+    np.isfinite(depth.numpy(), out=valid.numpy())
+    np.isposinf(depth.numpy(), out=sky.numpy())
     return {
-        "rgb": torch.from_numpy(np.stack([s["rgb"] for s in samples])).permute(0, 3, 1, 2).contiguous(),
+        "rgb": _stacked([s["rgb"] for s in samples], torch.uint8, channels_first=True),
         "depth": depth,
         "intrinsics": torch.from_numpy(np.stack([s["intrinsics"] for s in samples])),
-        "valid_mask": torch.isfinite(depth),
-        "sky_mask": torch.isposinf(depth),
+        "valid_mask": valid,
+        "sky_mask": sky,
         "metric": torch.tensor([bool(s["metric"]) for s in samples]),
         "label_type": [s["label_type"] for s in samples],
         "key": [s["key"] for s in samples],
@@ -48,9 +76,13 @@ class TorchStream(IterableDataset):
     def __iter__(self):
         info = get_worker_info()
         worker, workers = (info.id, info.num_workers) if info is not None else (0, 1)
+        reported = len(self.stream.errors)
         for index, samples in self.stream.batches(worker, workers):
             if samples:
-                yield collate(samples, index)
+                batch = collate(samples, index)
+                batch["errors"] = self.stream.errors[reported:]  # damaged samples skipped since the last batch
+                reported = len(self.stream.errors)
+                yield batch
 
     def state_after(self, batch_index: int) -> dict:
         """The state that resumes right after the batch with this index."""

@@ -1,12 +1,15 @@
 """The training stream: exact mixing, disjoint complete ranks and workers, exact resume, safe decoding."""
 
+import os
 import shutil
 
 import numpy as np
 import pytest
 
+from manifests.read import read_manifests
 from sharding.augment import Augment
 from sharding.format import ShardFormatError
+from sharding.shard_io import ShardCache
 from sharding.stream import Schedule, Stream, StreamError
 from tests.conftest import run_cli, small_run
 
@@ -95,16 +98,20 @@ def test_resume_after_k_batches_continues_identically_with_another_worker_count(
     assert consumed + tail == full
 
 
-def test_a_corrupt_shard_is_reported_and_skipped_or_raises(two_runs, tmp_path):
+def test_a_truncated_shard_loses_only_the_samples_past_the_cut_each_named(two_runs, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(two_runs[0], run)
     victim = sorted((run / "shards").iterdir())[0]
-    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 3])
+    cut = victim.stat().st_size // 3
+    victim.write_bytes(victim.read_bytes()[:cut])
+    rows = [r for r in read_manifests(str(run)).to_pylist() if r["shard"] == victim.name]
+    lost = {r["key"] for r in rows if r["offset"] + r["size"] > cut}
     stream = Stream([str(run)], seed=0)
-    with pytest.warns(UserWarning, match="skipping shard"):
+    with pytest.warns(UserWarning, match="skipping damaged sample"):
         survivors = list(stream)
-    assert len(stream.errors) == 1 and stream.errors[0]["shard"].endswith(victim.name)
-    assert 0 < len(survivors) < 18
+    assert lost and {e["key"] for e in stream.errors} == lost
+    assert all(e["shard"].endswith(victim.name) and "truncated" in e["error"] for e in stream.errors)
+    assert len(survivors) == 18 - len(lost)
     with pytest.raises(ShardFormatError, match="truncated"):
         list(Stream([str(run)], seed=0, on_error="raise"))
 
@@ -115,8 +122,6 @@ def test_dropped_keys_from_a_later_filter_are_skipped(two_runs, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(two_runs[1], run)
     refilter(str(run), ["filters.exposure.max_median=100"])
-    from manifests.read import read_manifests
-
     kept = {r["key"] for r in read_manifests(str(run)).to_pylist() if r["status"] == "kept"}
     assert 0 < len(kept) < 9
     assert {k for _, k in keys(Stream([str(run)], decode=False))} == kept
@@ -187,3 +192,194 @@ def test_torch_wrapper_hands_out_batches_in_order_across_workers(two_runs):
     resumed.load_state_dict(dataset.state_after(2))
     tail = list(torch.utils.data.DataLoader(resumed, batch_size=None, num_workers=2))
     assert [b["key"] for b in tail] == [b["key"] for b in batches[3:]]
+
+
+# ------------------------------------------------------------------------------------- shard-local order, I/O
+
+
+@pytest.fixture(scope="module")
+def many_shards(tmp_path_factory):
+    """18 samples in 9 shards of 1–3 samples."""
+    out = tmp_path_factory.mktemp("many") / "RUN"
+    small_run(out, "shard.max_bytes=30000")
+    return str(out)
+
+
+def order_of(stream):
+    return stream.rows_at(np.arange(len(stream.catalogue)))
+
+
+@pytest.mark.parametrize("block_shards", [1, 2, 3])
+def test_an_epoch_is_every_sample_once_in_blocks_of_block_shards_shards(many_shards, block_shards):
+    stream = Stream([many_shards], decode=False, seed=1, block_shards=block_shards)
+    rows = order_of(stream)
+    assert sorted(rows.tolist()) == list(range(18))  # a permutation of the catalogue
+    shard_of, sizes = stream.catalogue.shard, np.bincount(stream.catalogue.shard)
+    open_shards, seen = set(), {}
+    for row in rows:  # the epoch is a sequence of blocks, each all the samples of ≤ block_shards shards
+        shard = int(shard_of[row])
+        open_shards.add(shard)
+        seen[shard] = seen.get(shard, 0) + 1
+        assert len(open_shards) <= block_shards
+        if all(seen[s] == sizes[s] for s in open_shards):
+            open_shards.clear()
+    other_epoch = Stream([many_shards], decode=False, seed=1, block_shards=block_shards)
+    other_epoch.set_epoch(1)
+    assert order_of(other_epoch).tolist() != rows.tolist()
+    assert order_of(Stream([many_shards], decode=False, seed=2, block_shards=block_shards)).tolist() != rows.tolist()
+
+
+def test_block_shards_zero_is_the_full_shuffle_and_a_state_remembers_the_block_size(many_shards):
+    full = Stream([many_shards], decode=False, seed=1, block_shards=0)
+    rows = order_of(full)
+    assert sorted(rows.tolist()) == list(range(18))
+    runs_of_one_shard = np.count_nonzero(np.diff(full.catalogue.shard[rows]) != 0)
+    assert runs_of_one_shard >= 10  # jumps between shards nearly every sample (blocks of 1 would jump ≤ 8 times)
+    local = Stream([many_shards], decode=False, seed=1, block_shards=1)
+    assert np.count_nonzero(np.diff(local.catalogue.shard[order_of(local)]) != 0) == 8
+    with pytest.raises(StreamError, match="block_shards=0"):
+        local.load_state_dict(full.state_dict())
+
+
+def test_weighted_mixing_stays_exact_with_shard_local_order(two_runs):
+    stream = Stream(list(two_runs), by="run", weights=[0.3, 0.7], decode=False, epoch_size=600, block_shards=1)
+    groups = stream.catalogue.run[order_of_positions(stream, 600)]
+    prefix = np.concatenate([[0], np.cumsum(groups == 1)])
+    for n in (5, 40, 300):
+        assert np.abs(prefix[n:] - prefix[:-n] - 0.7 * n).max() <= 2.0
+
+
+def order_of_positions(stream, n):
+    return stream.rows_at(np.arange(n))
+
+
+def shard_descriptors(folder):
+    fd_dir = "/proc/self/fd"
+    found = 0
+    for name in os.listdir(fd_dir):
+        try:
+            found += os.readlink(os.path.join(fd_dir, name)).startswith(folder)
+        except OSError:
+            continue
+    return found
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="counts descriptors through /proc")
+def test_open_shards_never_exceed_max_open(many_shards):
+    stream = Stream([many_shards], seed=0, max_open=2, block_shards=3)
+    folder = os.path.join(many_shards, "shards")
+    peak = 0
+    for _ in stream:
+        peak = max(peak, shard_descriptors(folder))
+    assert peak == 2 and shard_descriptors(folder) == 0  # an epoch releases them all
+
+
+def flip_member(run, ext, index=0):
+    """Flip one byte in the middle of the index-th ``ext`` member of the run's shards; returns (key, shard name)."""
+    import tarfile
+
+    found = []
+    for name in sorted(os.listdir(os.path.join(run, "shards"))):
+        with tarfile.open(os.path.join(run, "shards", name)) as tar:
+            found += [(name, m) for m in tar.getmembers() if m.name.endswith(ext)]
+    name, member = found[index]
+    path = os.path.join(run, "shards", name)
+    data = bytearray(open(path, "rb").read())
+    data[member.offset_data + member.size // 2] ^= 0x04
+    open(path, "wb").write(bytes(data))
+    return member.name.rsplit(".", 2)[0], name
+
+
+def test_a_flipped_byte_in_a_jpeg_an_exr_or_a_meta_json_is_named_and_costs_no_neighbour(many_shards, tmp_path):
+    run = str(tmp_path / "RUN")
+    shutil.copytree(many_shards, run)
+    damaged = {flip_member(run, "rgb.jpg", 0), flip_member(run, "depth.exr", 5), flip_member(run, "meta.json", 11)}
+    stream = Stream([run], seed=0)
+    with pytest.warns(UserWarning, match="crc32 mismatch"):
+        samples = list(stream)
+    assert {(e["key"], os.path.basename(e["shard"])) for e in stream.errors} == damaged
+    assert all("crc32 mismatch" in e["error"] for e in stream.errors) and len(samples) == 15
+    unchecked = Stream([run], seed=0, verify=False)  # without the check, a flipped byte is silent garbage
+    with pytest.warns(UserWarning):
+        assert len(list(unchecked)) >= 16
+    with pytest.raises(ShardFormatError, match="crc32 mismatch"):
+        list(Stream([run], seed=0, on_error="raise"))
+
+
+def s3_options(env):
+    return {"endpoint_url": env["FSSPEC_S3_ENDPOINT_URL"], "key": "test", "secret": "test"}
+
+
+def test_a_run_on_s3_streams_like_the_local_one_fetching_each_shard_once(s3, many_shards, tmp_path):
+    env, fs = s3
+    fs.put(many_shards + "/", "curate-test/RUN/", recursive=True)
+    local = [(s["key"], s["depth"].tobytes()) for s in Stream([many_shards], seed=3, block_shards=2)]
+    def remote(cache, cache_bytes, **kw):
+        return Stream(["s3://curate-test/RUN"], seed=3, block_shards=2, cache_dir=str(tmp_path / cache),
+                      cache_bytes=cache_bytes, storage_options=s3_options(env), **kw)
+
+    stream = remote("cache", 1 << 20)
+    assert [(s["key"], s["depth"].tobytes()) for s in stream] == local
+    stats = stream.io_stats()
+    assert stats["fetches"] == 9 and stats.get("range_requests", 0) == 0 and stats["open_handles"] == 0
+    assert stats["fetched_bytes"] == int(stream.catalogue.shard_bytes.sum())
+    again = remote("cache", 1 << 20)
+    assert len(list(again)) == 18 and again.io_stats().get("fetches", 0) == 0  # all from the shared cache
+    small = remote("small", 70_000)  # room for two shards: the block being read, shards evicted behind it
+    assert [s["key"] for s in small] == [k for k, _ in local] and small.io_stats()["fetches"] >= 4
+    assert ShardCache(str(tmp_path / "small"), 70_000).usage() <= 70_000
+    tiny = remote("tiny", 1000)  # no shard fits: one ranged GET per sample, never a read-ahead
+    assert [s["key"] for s in tiny] == [k for k, _ in local] and tiny.io_stats()["range_requests"] == 18
+    victim = sorted(fs.ls("curate-test/RUN/shards"))[4]
+    fs.rm(victim)
+    gone = Stream(["s3://curate-test/RUN"], seed=3, cache_dir=str(tmp_path / "gone"),
+                  storage_options=s3_options(env))
+    with pytest.warns(UserWarning, match="the shard is missing"):
+        assert len(list(gone)) == 18 - len({e["key"] for e in gone.errors}) > 0
+    assert {os.path.basename(e["shard"]) for e in gone.errors} == {os.path.basename(victim)}
+
+
+def test_torch_stream_with_two_dataloader_workers_reads_s3(s3, many_shards, tmp_path):
+    torch = pytest.importorskip("torch")
+    from sharding.torch_stream import TorchStream
+
+    env, fs = s3
+    fs.put(many_shards + "/", "curate-test/RUN/", recursive=True)
+
+    def dataset(run, **kw):
+        return TorchStream(Stream([run], batch_size=3, seed=2, augment=Augment(32, 24), **kw))
+
+    local = list(torch.utils.data.DataLoader(dataset(many_shards), batch_size=None, num_workers=0))
+    remote = dataset("s3://curate-test/RUN", cache_dir=str(tmp_path / "cache"), storage_options=s3_options(env))
+    batches = list(torch.utils.data.DataLoader(remote, batch_size=None, num_workers=2))
+    assert [b["batch_index"] for b in batches] == list(range(6))
+    assert [b["key"] for b in batches] == [b["key"] for b in local]
+    assert all(torch.equal(a["rgb"], b["rgb"]) and a["errors"] == [] for a, b in zip(batches, local, strict=True))
+    assert len(os.listdir(tmp_path / "cache")) > 9  # the two workers shared one cache: 9 shards (+ lock files)
+
+
+def test_cli_stream_check_names_every_damaged_sample_and_exits_1(many_shards, tmp_path):
+    import json
+
+    clean = run_cli("stream", many_shards, "--check")
+    assert clean.returncode == 0 and "18 samples checked (decoded, crc32): 18 intact, 0 damaged" in clean.stdout
+    run = str(tmp_path / "RUN")
+    shutil.copytree(many_shards, run)
+    flipped = {flip_member(run, "rgb.jpg", 0), flip_member(run, "depth.exr", 5), flip_member(run, "meta.json", 11)}
+    shards = sorted(os.listdir(os.path.join(run, "shards")))
+    truncated, deleted = shards[3], shards[6]
+    with open(os.path.join(run, "shards", truncated), "r+b") as f:
+        f.truncate(1024)
+    os.remove(os.path.join(run, "shards", deleted))
+    rows = [r for r in read_manifests(run).to_pylist() if r["status"] == "kept"]
+    lost = {(r["key"], r["shard"]) for r in rows if r["shard"] in (truncated, deleted)}
+    result = run_cli("stream", run, "--check", "--json")
+    assert result.returncode == 1, result.stderr
+    lines = [json.loads(line) for line in result.stdout.splitlines()]
+    named = {(d["damaged"], os.path.basename(d["shard"])) for d in lines[:-1]}
+    assert named == flipped | lost and lines[-1]["damaged"] == len(named) and lines[-1]["samples"] == 18 - len(named)
+    listing = run_cli("stream", run, "--count", "18")  # no decoding, but no missing bytes listed as fine either
+    assert listing.returncode == 1
+    listed = {line.split()[1] for line in listing.stdout.splitlines() if line.strip()[:1].isdigit()}
+    assert not listed & {k for k, _ in lost} and {k for k, _ in lost} <= {
+        line.split()[1] for line in listing.stdout.splitlines() if line.startswith("DAMAGED")}

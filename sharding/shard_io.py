@@ -1,0 +1,391 @@
+"""Reading samples' bytes from shards, one process at a time: in place from a local disk; from object storage
+through a byte-limited cache that a background prefetcher fills with whole shards.
+
+Everything here belongs to the process that made it (`ShardReader`; the stream makes one per process, after a
+DataLoader forks): fsspec filesystems (s3fs refuses an instance inherited across a fork), the prefetch threads,
+and file descriptors.
+
+**Local shards** are read in place, one ``os.pread`` per sample, through at most ``max_open`` descriptors (the
+least recently used is closed first).
+
+**Remote shards** are fetched whole (``fs.get_file``: one streamed GET on S3 up to s3fs's block size, parallel
+parts above it), by at most ``prefetch`` background threads, in the order in which the process's schedule will
+first need them (`ShardReader.want`), into the cache directory; samples are then read from the local copy. Each
+byte is fetched once per epoch per cache directory. At most ``max_open`` shards are held per process: the ones
+being read and the next ones fetched. A shard outside that window (more live shards than ``max_open``, or a
+sample read outside the schedule by ``Stream.read_row``), and a shard that the cache has no room for, is read by
+one ranged request per sample instead, never by a read-ahead that re-fetches the rest of the shard.
+
+**The cache** (`ShardCache`) is shared by every process that names the same directory (the DataLoader workers of
+a rank, the ranks of a node): a shard is downloaded once, by the first process that claims it, and read by all.
+Files are named by the shard's sha256 and size (content-addressed: never stale, shared by runs that hold the same
+shard). The sizes of its files (complete shards, plus the full size of each download in flight) never add up to
+more than ``cache_bytes``: space is reserved under a directory lock before a download starts, by evicting the
+least recently used shards that no process holds. A held shard carries a shared ``flock``, which the kernel
+releases when its process dies; a download left by a dead process is recognised the same way and removed.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import os
+import threading
+from collections import Counter, OrderedDict
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
+
+from sharding.catalogue import Catalogue, filesystem
+
+PART = ".part"
+SHARD_SUFFIX = ".tar"
+
+
+def cache_name(sha256: str, size: int, url: str) -> str:
+    """The cache file of a shard: its content digest (or its URL's, when the index has none) and its size."""
+    digest = sha256 or hashlib.sha256(url.encode()).hexdigest()
+    return f"{digest}-{int(size)}{SHARD_SUFFIX}"
+
+
+def _reserved(name: str) -> int:
+    """The size a download in flight has reserved: the number in its name (``DIGEST-SIZE.tar.part``)."""
+    stem = name[: -len(SHARD_SUFFIX + PART)]
+    try:
+        return int(stem.rsplit("-", 1)[1])
+    except (IndexError, ValueError):
+        return 0
+
+
+class ShardCache:
+    """A directory of whole shards shared by processes, holding at most ``limit`` bytes (see the module doc)."""
+
+    def __init__(self, directory: str, limit: int) -> None:
+        os.makedirs(directory, exist_ok=True)
+        self.directory, self.limit = directory, int(limit)
+        self._lock_path = os.path.join(directory, ".lock")
+
+    def acquire(self, name: str, size: int, download: Callable[[str], None]) -> int | None:
+        """A read-only descriptor of the complete file ``name``, held (a shared lock, until it is closed) so no
+        process evicts it; downloaded first by ``download(path)`` unless another process has it or is fetching it.
+        None when it cannot fit: larger than the limit, or every other file held."""
+        path = os.path.join(self.directory, name)
+        part = path + PART
+        while True:
+            fd = self._hold(path)
+            if fd is not None:
+                return fd
+            with self._locked():
+                if os.path.exists(path):
+                    continue
+                waiter = _open_or_none(part, os.O_RDONLY)
+                if waiter is None:
+                    if not self._make_room(size):
+                        return None
+                    mine = os.open(part, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+                    fcntl.flock(mine, fcntl.LOCK_EX | fcntl.LOCK_NB)  # a new file: never blocks
+            if waiter is not None:  # another process is downloading it: wait until it is done (or dead)
+                fcntl.flock(waiter, fcntl.LOCK_SH)
+                os.close(waiter)
+                with self._locked():
+                    _remove_if_unheld(part)
+                continue
+            return self._download(path, part, mine, download)
+
+    def usage(self) -> int:
+        """Bytes the directory holds: complete shards plus what downloads in flight reserved (read under the
+        directory lock, so a download being published is not counted twice)."""
+        total = 0
+        with self._locked():
+            for entry in os.scandir(self.directory):
+                if entry.name.endswith(SHARD_SUFFIX + PART):
+                    total += _reserved(entry.name)
+                elif entry.name.endswith(SHARD_SUFFIX):
+                    total += _size_or_zero(entry)
+        return total
+
+    def remove(self, name: str) -> None:
+        """Drop a cached file that turned out damaged (its holders keep reading what they have open)."""
+        with self._locked():
+            try:
+                os.unlink(os.path.join(self.directory, name))
+            except FileNotFoundError:
+                pass
+
+    def _download(self, path: str, part: str, fd: int, download: Callable[[str], None]) -> int:
+        try:
+            download(part)
+        except BaseException:
+            with self._locked():
+                os.unlink(part)
+            os.close(fd)
+            raise
+        with self._locked():  # publish and downgrade to a shared hold while no evictor can look
+            os.replace(part, path)
+            fcntl.flock(fd, fcntl.LOCK_SH)
+        return fd
+
+    @contextmanager
+    def _locked(self):
+        fd = os.open(self._lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)
+
+    @staticmethod
+    def _hold(path: str) -> int | None:
+        fd = _open_or_none(path, os.O_RDONLY)
+        if fd is None:
+            return None
+        fcntl.flock(fd, fcntl.LOCK_SH)  # waits only while an evictor tests this file
+        try:
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if not same:  # evicted between the open and the lock
+            os.close(fd)
+            return None
+        os.utime(path)  # most recently used
+        return fd
+
+    def _make_room(self, size: int) -> bool:
+        """Under the directory lock: evict unheld shards, least recently used first, until ``size`` more fits."""
+        if size > self.limit:
+            return False
+        used, candidates = 0, []
+        for entry in os.scandir(self.directory):
+            if entry.name.endswith(SHARD_SUFFIX + PART):
+                if not _remove_if_unheld(entry.path):
+                    used += _reserved(entry.name)
+            elif entry.name.endswith(SHARD_SUFFIX):
+                try:
+                    stat = entry.stat()
+                except FileNotFoundError:
+                    continue
+                used += stat.st_size
+                candidates.append((stat.st_mtime, entry.path, stat.st_size))
+        for _, victim, victim_size in sorted(candidates):
+            if used + size <= self.limit:
+                break
+            if _remove_if_unheld(victim):
+                used -= victim_size
+        return used + size <= self.limit
+
+
+def _open_or_none(path: str, flags: int) -> int | None:
+    try:
+        return os.open(path, flags)
+    except FileNotFoundError:
+        return None
+
+
+def _size_or_zero(entry: os.DirEntry) -> int:
+    try:
+        return entry.stat().st_size
+    except FileNotFoundError:
+        return 0
+
+
+def _remove_if_unheld(path: str) -> bool:
+    """Delete ``path`` if no process holds it (a shared hold, or a download's exclusive one); True if gone."""
+    fd = _open_or_none(path, os.O_RDONLY)
+    if fd is None:
+        return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return False
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+    os.close(fd)
+    return True
+
+
+class ShardReader:
+    """One process's reads of a catalogue's shards (see the module docstring). Not shared across processes."""
+
+    def __init__(self, catalogue: Catalogue, *, max_open: int, prefetch: int, cache_dir: str, cache_bytes: int,
+                 storage_options: dict | None = None) -> None:
+        self.catalogue, self.max_open, self.prefetch = catalogue, max_open, prefetch
+        self.cache_dir, self.cache_bytes, self.storage_options = cache_dir, cache_bytes, storage_options
+        self.pid = os.getpid()
+        self.stats: Counter = Counter()
+        self._stats_lock = threading.Lock()
+        self._runs: dict[int, tuple] = {}
+        self._local_fds: OrderedDict[int, int] = OrderedDict()
+        self._held: OrderedDict[int, int] = OrderedDict()
+        self._pending: dict[int, Future] = {}
+        self._submitted: dict[int, int] = {}  # shard → releases seen when its fetch was submitted
+        self._uncached: dict[int, int] = {}  # shard → releases seen when the cache had no room for it
+        self._releases = 0
+        self._sizes: dict[int, int] = {}
+        self._pool: ThreadPoolExecutor | None = None
+        self._cache: ShardCache | None = None
+
+    # ------------------------------------------------------------------------------------------ locations
+
+    def _run(self, run: int) -> tuple:
+        """(filesystem, root path, is local) of a run, made in this process."""
+        if run not in self._runs:
+            from fsspec.implementations.local import LocalFileSystem
+
+            fs, root = filesystem(self.catalogue.run_roots[run], self.storage_options)
+            self._runs[run] = (fs, root, isinstance(fs, LocalFileSystem))
+        return self._runs[run]
+
+    def _where(self, shard: int) -> tuple:
+        fs, root, local = self._run(int(self.catalogue.shard_run[shard]))
+        return fs, f"{root}/shards/{self.catalogue.shard_names[shard]}", local
+
+    def is_local(self, shard: int) -> bool:
+        return self._where(shard)[2]
+
+    def size(self, shard: int) -> int:
+        """The shard's size as stored now (raises FileNotFoundError for a missing shard)."""
+        if shard not in self._sizes:
+            fs, path, local = self._where(shard)
+            self._sizes[shard] = os.path.getsize(path) if local else int(fs.size(path))
+            self._count("size_requests", 0 if local else 1)
+        return self._sizes[shard]
+
+    # ---------------------------------------------------------------------------------------------- reads
+
+    def read(self, shard: int, offset: int, size: int) -> bytes:
+        """The bytes ``[offset, offset + size)`` of a shard (fewer at its end, if it is truncated)."""
+        fs, path, local = self._where(shard)
+        if local:
+            return os.pread(self._local_fd(shard, path), size, offset)
+        fd = self._held_fd(shard)
+        if fd is not None:
+            return os.pread(fd, size, offset)
+        self._count("range_requests", 1)
+        data = fs.cat_file(path, start=offset, end=offset + size)
+        self._count("range_bytes", len(data))
+        return data
+
+    def _local_fd(self, shard: int, path: str) -> int:
+        fd = self._local_fds.pop(shard, None)
+        if fd is None:
+            while len(self._local_fds) >= self.max_open:
+                os.close(self._local_fds.popitem(last=False)[1])
+            fd = os.open(path, os.O_RDONLY)
+        self._local_fds[shard] = fd  # most recently used last
+        return fd
+
+    def _held_fd(self, shard: int) -> int | None:
+        if shard in self._held:
+            return self._held[shard]
+        future = self._pending.pop(shard, None)
+        if future is None:
+            return None
+        fd = future.result()  # a failed fetch (missing shard …) raises here, for the sample that needed it
+        if fd is None:
+            self._uncached[shard] = self._submitted.get(shard, self._releases)
+            return None
+        self._held[shard] = fd
+        return fd
+
+    # ------------------------------------------------------------------------------------------- prefetch
+
+    def want(self, shards: list[int]) -> None:
+        """The shards this process will read next, in order of first use: hold the first ``max_open`` (fetching
+        those not yet cached, ``prefetch`` at a time), release the others. Local shards need nothing."""
+        shards = [s for s in shards if not self.is_local(s)][: self.max_open]
+        target = set(shards)
+        for shard in [s for s in self._held if s not in target]:
+            os.close(self._held.pop(shard))
+            self._releases += 1
+        for shard in [s for s, f in self._pending.items() if s not in target and (f.done() or f.cancel())]:
+            _close_result(self._pending.pop(shard))
+        for shard in [s for s, f in self._pending.items() if f.done() and f.exception() is None and f.result() is None]:
+            self._pending.pop(shard)
+            self._uncached[shard] = self._submitted.get(shard, self._releases)
+        # a shard the cache had no room for is tried again once this process has released one
+        self._uncached = {s: r for s, r in self._uncached.items() if s in target and r == self._releases}
+        in_flight = sum(not f.done() for f in self._pending.values())
+        for shard in shards:
+            if in_flight >= self.prefetch or len(self._held) + len(self._pending) >= self.max_open:
+                break
+            if shard in self._held or shard in self._pending or shard in self._uncached:
+                continue
+            self._pending[shard] = self._threads().submit(self._fetch, shard)
+            self._submitted[shard] = self._releases
+            in_flight += 1
+
+    def _threads(self) -> ThreadPoolExecutor:
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.prefetch, thread_name_prefix="curate-prefetch")
+        return self._pool
+
+    def cache(self) -> ShardCache:
+        if self._cache is None:
+            self._cache = ShardCache(self.cache_dir, self.cache_bytes)
+        return self._cache
+
+    def _cache_name(self, shard: int, size: int) -> str:
+        cat = self.catalogue
+        return cache_name(cat.shard_sha256[shard], size, cat.shard_url(shard))
+
+    def _fetch(self, shard: int) -> int | None:
+        """(A prefetch thread.) The held descriptor of the shard's cached copy, downloading it if needed."""
+        fs, path, _ = self._where(shard)
+        expected = int(self.catalogue.shard_bytes[shard])
+        if expected < 0:
+            expected = self.size(shard)
+        name = self._cache_name(shard, expected)
+
+        def download(target: str) -> None:
+            fs.get_file(path, target)
+            self._count("fetches", 1)
+            self._count("fetched_bytes", os.path.getsize(target))
+
+        fd = self.cache().acquire(name, expected, download)
+        if fd is not None and os.fstat(fd).st_size != expected:  # the stored shard is not what the index says:
+            self.cache().remove(name)  # read what it has (the samples' checks name the damage), never reuse it
+        return fd
+
+    def forget(self, shard: int) -> None:
+        """A sample of this shard's cached copy failed its check: drop the copy so no later reader trusts it."""
+        if not self.is_local(shard) and (shard in self._held or shard in self._pending):
+            self.cache().remove(self._cache_name(shard, int(self.catalogue.shard_bytes[shard])))
+
+    def _count(self, name: str, amount: int) -> None:
+        with self._stats_lock:
+            self.stats[name] += amount
+
+    # ------------------------------------------------------------------------------------------- handles
+
+    def open_handles(self) -> int:
+        """Shard descriptors open now (local ones, held cached copies, fetches in flight or done)."""
+        return len(self._local_fds) + len(self._held) + len(self._pending)
+
+    def release(self) -> None:
+        """Close every shard descriptor (the cache keeps the files)."""
+        self.want([])
+        for future in list(self._pending.values()):
+            _close_result(future, wait=True)
+        self._pending.clear()
+        while self._local_fds:
+            os.close(self._local_fds.popitem()[1])
+
+    def close(self) -> None:
+        self.release()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+
+def _close_result(future: Future, wait: bool = False) -> None:
+    if future.cancelled() or (not wait and not future.done()):
+        return
+    try:
+        fd = future.result()
+    except Exception:  # a failed fetch of a shard no longer wanted: nothing to close
+        return
+    if fd is not None:
+        os.close(fd)
