@@ -66,7 +66,8 @@ def plan(cfg: RunConfig) -> list[dict]:
 
 
 RUN_FOLDERS = ("manifests", "shards", "thumbs", "logs", "_done", "report", ".staging")
-RUN_FILES = ("config.json", "plan.json", "index.json", "stats.json", "filters.json", "weights.parquet")
+RUN_FILES = ("config.json", "plan.json", "index.json", "stats.json", "filters.json", "weights.parquet",
+             "catalogue.parquet")
 
 
 def prepare_run_dir(cfg: RunConfig, tasks: list[dict], *, force: bool = False) -> Store:

@@ -11,6 +11,7 @@ from collections import Counter, defaultdict
 
 from curate.stats import reason_code
 from manifests.read import read_manifests
+from sharding.catalogue import write_catalogue
 from sharding.index import build_index
 
 
@@ -54,6 +55,7 @@ def finalize(run_dir: str) -> dict:
         records.append({**record, "skip_keys": keys, "num_kept": record["count"] - len(keys)})
     index = build_index(records)
     index["num_kept"] = sum(r["num_kept"] for r in records)
+    write_catalogue(run_dir, markers)  # the stream's one-file catalogue of the kept samples
     store.write_json("index.json", index)
     stats.update(
         tasks_planned=len(planned),
