@@ -1,17 +1,37 @@
-"""Loader throughput: decoded samples/s per core, 640×480 shards → 512×384 crops, against two same-run baselines.
+"""Loader throughput, locally and from object storage: `sharding.stream.Stream` / `TorchStream` beside plain
+webdataset on the same shards, every loader decoding with the same `curate.codecs` functions and cropping
+640×480 → 512×384 the same way; figures are medians of interleaved rounds measured in this run.
 
-(a) the plain `webdataset` library reading the same shards sequentially, decoding with the same codecs and
-applying the same crop; (b) the decode-only floor: JPEG + EXR decode of the same samples' bytes, already in
-memory. Everything runs on one thread (OpenCV and OpenEXR thread pools set to 1). Targets: ≥ 1.0× (a), ≥ 0.8× (b).
+The corpus: ``--unique`` synthetic 640×480 samples, exported and replicated ``--copies`` times under new keys,
+curated again from the folder format into ``--shards`` shards (so building it costs a few renders, not hundreds).
+"S3" is a moto server on loopback behind `bench/s3_proxy.py`, which adds ``--delay`` (20 ms) before every
+response and counts requests and bytes; the Stream reads it through its shard cache (a fresh directory per
+round), plain webdataset streams each shard with one ``curl`` GET (the usual ``pipe:`` way).
 
-    python bench/loader_throughput.py [--samples 48] [--rounds 3]
+Printed, each with its target and PASS/FAIL: local Stream ÷ decode floor (≥ 0.9); the crc32 check's cost
+(checked ÷ unchecked ≥ 0.95); Stream from S3 ÷ its own local rate (≥ 0.9), in one process and with 2 DataLoader
+workers; bytes read ÷ bytes needed per epoch (≤ 1.05); TorchStream ÷ plain webdataset, 2 workers each, locally
+(≥ 1.0); catalogue requests per run (constant: ≤ 4); over ``--handle-shards`` (64) shards: open shard handles ≤
+``max_open`` and the cache never above ``cache_bytes``. Also printed: requests per sample, webdataset's figures,
+peak RSS per DataLoader worker, and the order's locality (neighbouring samples from one scene, scenes per batch)
+for several ``block_shards`` against the full shuffle.
+
+Mosaic Streaming and LitData are not run: ``pip install mosaicml-streaming`` would downgrade the shared
+environment's numpy (2.4 → 2.1), and LitData pulls torchvision, which this project does not install.
+
+    python bench/loader_throughput.py --store s3       # everything (local figures are its baselines)
+    python bench/loader_throughput.py --store local    # local figures only
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import resource
+import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -23,39 +43,100 @@ import numpy as np  # noqa: E402
 import OpenEXR  # noqa: E402
 import webdataset as wds  # noqa: E402
 
+from bench.s3_proxy import loopback_s3  # noqa: E402
 from curate.codecs import decode_depth_exr, decode_rgb  # noqa: E402
 from curate.config import resolve  # noqa: E402
+from curate.export import export  # noqa: E402
 from curate.run import run  # noqa: E402
 from sharding.augment import Augment, crop_resize  # noqa: E402
 from sharding.index import read_index  # noqa: E402
+from sharding.shard_io import ShardCache  # noqa: E402
 from sharding.stream import Stream  # noqa: E402
 
 AUGMENT = Augment(512, 384, fov_scale=(0.8, 1.0), aspect_jitter=(1.0, 1.0), colour=0, blur_prob=0, jpeg_prob=0)
+BATCH = 8
+BUCKET = "bench"
 
 
-def ours(run_dir: str) -> tuple[int, float]:
-    stream = Stream([run_dir], augment=AUGMENT, seed=0)  # reading the manifests is once per process: not timed
-    started = time.perf_counter()
-    n = sum(1 for _ in stream)
-    return n, time.perf_counter() - started
+def single_threaded() -> None:
+    cv2.setNumThreads(1)
+    OpenEXR.set_global_thread_count(1)
 
 
-def plain_webdataset(run_dir: str) -> tuple[int, float]:
-    urls = [f"{run_dir}/shards/{s['name']}" for s in read_index(run_dir)["shards"]]
-    started = time.perf_counter()
-    n = 0
-    for position, item in enumerate(wds.WebDataset(urls, shardshuffle=False, empty_check=False)):
-        rgb, depth = decode_rgb(item["rgb.jpg"]), decode_depth_exr(item["depth.exr"])
-        k = np.array(json.loads(item["meta.json"])["intrinsics"])
-        crop_resize(rgb, depth, k, 512, 384, np.random.default_rng([0, 0, position, 1]), (0.8, 1.0), (1.0, 1.0))
-        n += 1
-    return n, time.perf_counter() - started
+# --------------------------------------------------------------------------------------------------- corpus
+
+
+def build_corpus(directory: str, unique: int, copies: int, shards: int, resolution: str) -> str:
+    """A run of ``unique × copies`` samples in ``shards`` shards (see the module docstring); returns its path."""
+    base, folder, root = (os.path.join(directory, name) for name in ("base", "folder", "root"))
+    run(resolve("synthetic", base, limit=unique, workers=2,
+                sets=[f"synthetic.resolutions={resolution}", "filters.enabled=", "run.thumbnails=false"]))
+    export(base, folder)
+    samples = sorted(os.path.relpath(d, folder) for d, _, files in os.walk(folder) if "meta.json" in files)
+    for copy in range(copies):
+        for rel in samples:
+            scene, rest = rel.split(os.sep, 1)
+            target = os.path.join(root, f"c{copy:02d}_{scene}", rest)
+            os.makedirs(target)
+            for name in os.listdir(os.path.join(folder, rel)):
+                os.link(os.path.join(folder, rel, name), os.path.join(target, name))
+    per_unit = math.ceil(len(samples) * copies / shards)
+    out = os.path.join(directory, "RUN")
+    run(resolve("folder", out, root=root, workers=2, sets=[
+        f"folder.samples_per_unit={per_unit}", "run.units_per_task=1", "filters.enabled=", "run.thumbnails=false",
+        "folder.label_type=synthetic", "folder.metric=true"]))
+    return out
+
+
+def corpus(directory: str, unique: int, copies: int, shards: int, resolution: str) -> str:
+    """The corpus in ``directory``, built unless an earlier run with the same sizes left it there."""
+    out, stamp = os.path.join(directory, "RUN"), os.path.join(directory, "sizes.json")
+    sizes = [unique, copies, shards, resolution]
+    if os.path.exists(stamp) and json.load(open(stamp)) == sizes:
+        return out
+    shutil.rmtree(directory, ignore_errors=True)
+    build_corpus(directory, unique, copies, shards, resolution)
+    json.dump(sizes, open(stamp, "w"))
+    return out
+
+
+def upload(store, run_dir: str, bucket: str) -> tuple[str, list[str]]:
+    """Put a run's catalogue, index and shards into a bucket; returns its URL and each shard's presigned URL
+    through the proxy. The filesystems are dropped before any DataLoader forks (see `load_catalogue`)."""
+    import gc
+
+    import fsspec
+
+    fs = fsspec.filesystem("s3", skip_instance_cache=True, **store.storage_options(direct=True))
+    fs.mkdir(bucket)
+    for name in ("catalogue.parquet", "index.json"):
+        fs.put_file(os.path.join(run_dir, name), f"{bucket}/RUN/{name}")
+    fs.put(os.path.join(run_dir, "shards") + "/", f"{bucket}/RUN/shards/", recursive=True)
+    proxied = fsspec.filesystem("s3", skip_instance_cache=True, **store.storage_options())
+    urls = [proxied.url(f"{bucket}/RUN/shards/{n}", expires=86400) for n in shard_names(run_dir)]
+    del fs, proxied
+    gc.collect()
+    return f"s3://{bucket}/RUN", urls
+
+
+# -------------------------------------------------------------------------------------------------- loaders
+
+
+def shard_names(run_dir: str) -> list[str]:
+    return [s["name"] for s in read_index(run_dir)["shards"]]
+
+
+def decode_and_crop(item: dict, position: int) -> dict:
+    rgb, depth = decode_rgb(item["rgb.jpg"]), decode_depth_exr(item["depth.exr"])
+    k = np.array(json.loads(item["meta.json"])["intrinsics"])
+    rgb, depth, k = crop_resize(rgb, depth, k, 512, 384, np.random.default_rng([0, 0, position, 1]), (0.8, 1.0),
+                                (1.0, 1.0))
+    return {"rgb": rgb, "depth": depth, "intrinsics": k}
 
 
 def decode_floor(run_dir: str) -> tuple[int, float]:
-    urls = [f"{run_dir}/shards/{s['name']}" for s in read_index(run_dir)["shards"]]
-    blobs = [(item["rgb.jpg"], item["depth.exr"]) for item in wds.WebDataset(urls, shardshuffle=False,
-                                                                             empty_check=False)]
+    urls = [f"{run_dir}/shards/{n}" for n in shard_names(run_dir)]
+    blobs = [(i["rgb.jpg"], i["depth.exr"]) for i in wds.WebDataset(urls, shardshuffle=False, empty_check=False)]
     started = time.perf_counter()
     for jpg, exr in blobs:
         decode_rgb(jpg)
@@ -63,30 +144,246 @@ def decode_floor(run_dir: str) -> tuple[int, float]:
     return len(blobs), time.perf_counter() - started
 
 
+def webdataset_one(urls: list[str]) -> tuple[int, float]:
+    started = time.perf_counter()
+    n = sum(1 for position, item in enumerate(wds.WebDataset(urls, shardshuffle=False, empty_check=False))
+            if decode_and_crop(item, position) is not None)
+    return n, time.perf_counter() - started
+
+
+def _wds_sample(item: dict) -> dict:
+    return decode_and_crop(item, int.from_bytes(item["__key__"].encode()[-4:], "little"))
+
+
+def webdataset_workers(urls: list[str], workers: int = 2) -> tuple[int, float]:
+    import torch
+
+    dataset = wds.WebDataset(urls, shardshuffle=False, empty_check=False, workersplitter=wds.split_by_worker,
+                             nodesplitter=None).map(_wds_sample)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=BATCH, num_workers=workers, prefetch_factor=4)
+    started = time.perf_counter()
+    n = sum(len(batch["rgb"]) for batch in loader)
+    return n, time.perf_counter() - started
+
+
+STALLS: list[dict] = []  # per Stream epoch: how often and how long the decode loop waited for a fetch
+
+
+def stream_one(runs: list[str], **options) -> tuple[int, float]:
+    stream = Stream(runs, augment=AUGMENT, seed=0, **options)  # the catalogue is read once per job: not timed
+    started = time.perf_counter()
+    n = sum(1 for _ in stream)
+    elapsed = time.perf_counter() - started
+    stats = stream.io_stats()
+    STALLS.append({"waits": stats.get("waits", 0), "wait_ms": stats.get("wait_ms", 0)})
+    stream.close()
+    return n, elapsed
+
+
+class _Measured:
+    """A TorchStream whose workers write their peak and private memory when their part of the epoch ends."""
+
+    def __new__(cls, stream: Stream, folder: str):
+        from sharding.torch_stream import TorchStream
+
+        class Measured(TorchStream):
+            def __iter__(self):
+                yield from super().__iter__()
+                from torch.utils.data import get_worker_info
+
+                info = get_worker_info()
+                with open(os.path.join(folder, f"worker-{info.id if info else 0}.json"), "w") as f:
+                    json.dump({"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                               "private_mb": private_mb()}, f)
+
+        return Measured(stream)
+
+
+def private_mb() -> float:
+    try:
+        with open("/proc/self/smaps_rollup") as f:
+            fields = dict(line.split(":", 1) for line in f if ":" in line)
+        return sum(int(fields[k].split()[0]) for k in ("Private_Clean", "Private_Dirty")) / 1024
+    except OSError:
+        return float("nan")
+
+
+def torch_stream_workers(runs: list[str], memory: str | None = None, workers: int = 2, **options):
+    import torch
+
+    stream = Stream(runs, augment=AUGMENT, seed=0, batch_size=BATCH, **options)
+    dataset = _Measured(stream, memory or tempfile.mkdtemp())
+    loader = torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=workers, prefetch_factor=4)
+    started = time.perf_counter()
+    n = sum(len(batch["key"]) for batch in loader)
+    return n, time.perf_counter() - started
+
+
+# ------------------------------------------------------------------------------------------------ reporting
+
+
+def verdict(value: float, target: float, at_least: bool = True) -> str:
+    ok = value >= target if at_least else value <= target
+    return f"(target {'≥' if at_least else '≤'} {target:g}) {'PASS' if ok else 'FAIL'}"
+
+
+def median_rate(results: list[tuple[int, float]]) -> float:
+    return statistics.median(n / seconds for n, seconds in results)
+
+
+def locality(run_dir: str) -> list[tuple[str, float, float, float]]:
+    """Per block size: P(neighbouring positions share a scene), scenes per batch of 8, shards per 32 positions."""
+    rows = []
+    for block in (1, 2, 4, 8, 0):
+        stream = Stream([run_dir], decode=False, seed=0, block_shards=block)
+        order = stream.rows_at(np.arange(len(stream.catalogue)))
+        scenes = np.array([k.split("/")[1] for k in stream.catalogue.key.to_pylist()])[order]
+        shards = stream.catalogue.shard[order]
+        same = float(np.mean(scenes[1:] == scenes[:-1]))
+        per_batch = float(np.mean([len(set(scenes[i:i + BATCH])) for i in range(0, len(scenes) - BATCH + 1, BATCH)]))
+        live = float(np.mean([len(set(shards[i:i + 32].tolist())) for i in range(0, len(shards) - 31, 32)]))
+        rows.append(("full shuffle" if block == 0 else f"{block} shard(s)", same, per_batch, live))
+    return rows
+
+
+# ----------------------------------------------------------------------------------------------------- main
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--samples", type=int, default=48)
+    parser.add_argument("--store", choices=("local", "s3"), default="s3")
+    parser.add_argument("--unique", type=int, default=24, help="Distinct rendered samples.")
+    parser.add_argument("--copies", type=int, default=12, help="Copies of each under new keys.")
+    parser.add_argument("--shards", type=int, default=16)
+    parser.add_argument("--handle-shards", type=int, default=64, help="Shards of the handle and cache check.")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--delay", type=float, default=0.020, help="Seconds the proxy adds before each response.")
+    parser.add_argument("--corpus", default=None, help="Keep the two corpora in this folder and reuse them on the "
+                        "next run (default: a temporary folder, removed).")
     args = parser.parse_args()
-    cv2.setNumThreads(1)
-    OpenEXR.set_global_thread_count(1)
-    with tempfile.TemporaryDirectory() as directory:
-        run_dir = f"{directory}/RUN"
-        cfg = resolve("synthetic", run_dir, limit=args.samples, workers=1,
-                      sets=["synthetic.resolutions=640x480", "filters.enabled="])
-        run(cfg)
-        best = {"ours": [], "webdataset": [], "floor": []}
-        for _ in range(args.rounds):
-            for name, fn in (("ours", ours), ("webdataset", plain_webdataset), ("floor", decode_floor)):
-                n, seconds = fn(run_dir)
-                best[name].append(n / seconds)
-    rate = {name: max(values) for name, values in best.items()}
-    print(f"{args.samples} samples, 640x480 → 512x384, one thread, best of {args.rounds}")
-    print(f"decode-only floor (JPEG + EXR):   {rate['floor']:7.1f} samples/s")
-    print(f"plain webdataset + same decode:   {rate['webdataset']:7.1f} samples/s")
-    print(f"curate Stream (random access):    {rate['ours']:7.1f} samples/s")
-    print(f"ratio vs webdataset: {rate['ours'] / rate['webdataset']:.2f} (target ≥ 1.0); "
-          f"vs floor: {rate['ours'] / rate['floor']:.2f} (target ≥ 0.8)")
+    single_threaded()
+    work = tempfile.mkdtemp(prefix="curate-loader-bench-")
+    corpora = args.corpus or work
+    try:
+        started = time.perf_counter()
+        run_dir = corpus(os.path.join(corpora, "main"), args.unique, args.copies, args.shards, "640x480")
+        small = corpus(os.path.join(corpora, "small"), 16, math.ceil(2 * args.handle_shards / 16),
+                       args.handle_shards, "160x120")
+        print(f"corpus: {read_index(run_dir)['num_samples']} samples 640x480 in {read_index(run_dir)['num_shards']} "
+              f"shards; handle check: {read_index(small)['num_shards']} shards (built in "
+              f"{time.perf_counter() - started:.0f} s)")
+        if args.store == "local":
+            report_local(run_dir, small, args, work)
+        else:
+            with loopback_s3(args.delay) as store:
+                report_s3(run_dir, small, args, work, store)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def report_local(run_dir: str, small: str, args, work: str) -> dict:
+    urls = [f"{run_dir}/shards/{n}" for n in shard_names(run_dir)]
+    results = {k: [] for k in ("floor", "wds", "stream", "unchecked", "torch2", "wds2")}
+    for _ in range(args.rounds):
+        results["floor"].append(decode_floor(run_dir))
+        results["wds"].append(webdataset_one(urls))
+        results["stream"].append(stream_one([run_dir]))
+        results["unchecked"].append(stream_one([run_dir], verify=False))
+        results["wds2"].append(webdataset_workers(urls))
+        results["torch2"].append(torch_stream_workers([run_dir]))
+    rate = {k: median_rate(v) for k, v in results.items()}
+    print(f"\nlocal, one process, medians of {args.rounds} (samples/s):")
+    print(f"  decode-only floor (JPEG + EXR)      {rate['floor']:7.1f}")
+    print(f"  plain webdataset + decode + crop    {rate['wds']:7.1f}   ({rate['wds'] / rate['floor']:.2f} of floor)")
+    print(f"  Stream (crc32 checked) + crop       {rate['stream']:7.1f}   "
+          f"({rate['stream'] / rate['floor']:.2f} of floor) {verdict(rate['stream'] / rate['floor'], 0.9)}")
+    print(f"  Stream, crc32 not checked           {rate['unchecked']:7.1f}   checked ÷ unchecked "
+          f"{rate['stream'] / rate['unchecked']:.3f} {verdict(rate['stream'] / rate['unchecked'], 0.95)}")
+    print(f"local, 2 DataLoader workers, batches of {BATCH} (samples/s):")
+    print(f"  plain webdataset                    {rate['wds2']:7.1f}")
+    print(f"  TorchStream                         {rate['torch2']:7.1f}   "
+          f"÷ webdataset {rate['torch2'] / rate['wds2']:.2f} {verdict(rate['torch2'] / rate['wds2'], 1.0)}")
+    report_handles([small], "local", work)
+    print("\norder locality (this corpus; a shard holds few scenes):")
+    print("  block            P(neighbours share a scene)   scenes per batch of 8   shards per 32 positions")
+    for name, same, per_batch, live in locality(run_dir):
+        print(f"  {name:<16} {same:27.3f} {per_batch:23.2f} {live:25.2f}")
+    return rate
+
+
+def report_s3(run_dir: str, small: str, args, work: str, store) -> None:
+    remote, presigned = upload(store, run_dir, BUCKET)
+    small_remote, _ = upload(store, small, f"{BUCKET}-small")
+    urls = [f"pipe:curl -s -f '{url}'" for url in presigned]
+    options = store.storage_options()
+    needed = int(Stream([run_dir], decode=False).catalogue.size.sum())
+    store.reset()
+    Stream([remote], decode=False, storage_options=options)
+    catalogue_requests = store.stats()["requests"]
+    local = report_local(run_dir, small, args, work)
+    results = {k: [] for k in ("stream", "wds", "torch2", "wds2")}
+    traffic = {k: [] for k in results}
+    STALLS.clear()
+    memory = os.path.join(work, "memory")
+    os.makedirs(memory)
+    for _ in range(args.rounds):
+        for name, measure in (
+                ("stream", lambda: stream_one([remote], cache_dir=tempfile.mkdtemp(dir=work), storage_options=options)),
+                ("wds", lambda: webdataset_one(urls)),
+                ("torch2", lambda: torch_stream_workers([remote], memory, cache_dir=tempfile.mkdtemp(dir=work),
+                                                        storage_options=options)),
+                ("wds2", lambda: webdataset_workers(urls))):
+            store.reset()
+            results[name].append(measure())
+            traffic[name].append(store.stats())
+    rate = {k: median_rate(v) for k, v in results.items()}
+    samples = {k: results[k][0][0] for k in results}
+    read = {k: statistics.median(t["bytes"] for t in traffic[k]) / needed for k in traffic}
+    per_sample = {k: statistics.median(t["requests"] for t in traffic[k]) / samples[k] for k in traffic}
+    print(f"\nS3 (moto on loopback, +{args.delay * 1000:.0f} ms per response), medians of {args.rounds}:")
+    print("  loader                          samples/s  ÷ own local   bytes read ÷ needed   requests/sample")
+    rows = (("Stream, one process", "stream", local["stream"]),
+            ("plain webdataset, one process", "wds", local["wds"]),
+            ("TorchStream, 2 workers", "torch2", local["torch2"]),
+            ("plain webdataset, 2 workers", "wds2", local["wds2"]))
+    for label, key, own in rows:
+        print(f"  {label:<31} {rate[key]:9.1f} {rate[key] / own:12.2f} {read[key]:21.3f} {per_sample[key]:17.3f}")
+    print(f"  Stream from S3 ÷ local, one process: {rate['stream'] / local['stream']:.2f} "
+          f"{verdict(rate['stream'] / local['stream'], 0.9)}")
+    print(f"  TorchStream from S3 ÷ local, 2 workers: {rate['torch2'] / local['torch2']:.2f} "
+          f"{verdict(rate['torch2'] / local['torch2'], 0.9)}")
+    print(f"  bytes read ÷ needed, Stream one process: {read['stream']:.3f} {verdict(read['stream'], 1.05, False)}; "
+          f"2 workers: {read['torch2']:.3f} {verdict(read['torch2'], 1.05, False)}")
+    print(f"  catalogue requests per run: {catalogue_requests} {verdict(catalogue_requests, 4, False)}")
+    waits = statistics.median(s["waits"] for s in STALLS)
+    print(f"  Stream, one process: the decode loop waited for a fetch {waits:g} time(s) per epoch, "
+          f"{statistics.median(s['wait_ms'] for s in STALLS):g} ms in all (median)")
+    for name in sorted(os.listdir(memory)):
+        figures = json.load(open(os.path.join(memory, name)))
+        print(f"  {name[:-5]} (S3, 2 workers): peak RSS {figures['peak_rss_mb']:.0f} MB, private at its end "
+              f"{figures['private_mb']:.0f} MB")
+    report_handles([small_remote], "S3", work, options)
+
+
+def report_handles(runs: list[str], where: str, work: str, storage_options: dict | None = None) -> None:
+    """An epoch over many shards with a small handle bound and (remote) a cache of a few shards."""
+    cache_dir = tempfile.mkdtemp(dir=work)
+    probe = Stream(runs, decode=False, storage_options=storage_options)
+    limit = int(8 * probe.catalogue.shard_bytes.max())
+    stream = Stream(runs, seed=0, max_open=4, block_shards=2, cache_dir=cache_dir, cache_bytes=limit,
+                    storage_options=storage_options)
+    cache = ShardCache(cache_dir, limit)
+    peak_handles = peak_cache = 0
+    for _ in stream:
+        peak_handles = max(peak_handles, stream.io_stats()["open_handles"])
+        peak_cache = max(peak_cache, cache.usage())
+    after = stream.io_stats()
+    print(f"\n{where}: an epoch over {probe.catalogue.num_shards} shards with max_open=4, cache_bytes={limit}:")
+    print(f"  open shard handles: peak {peak_handles}, after the epoch {after['open_handles']} "
+          f"{verdict(peak_handles, 4, False)}")
+    if where != "local":
+        print(f"  cache: peak {peak_cache} bytes {verdict(peak_cache, limit, False)}; "
+              f"{after.get('fetches', 0)} whole-shard fetches, {after.get('range_requests', 0)} ranged reads")
 
 
 if __name__ == "__main__":

@@ -87,11 +87,13 @@ def run_root(run: str) -> str:
     return run[: -len("/index.json")] if run.endswith("/index.json") or run == "index.json" else run
 
 
-def filesystem(url: str, storage_options: dict | None = None):
-    """(fsspec filesystem, path on it) of a URL: call it in the process that will use the filesystem."""
+def filesystem(url: str, storage_options: dict | None = None, private: bool = False):
+    """(fsspec filesystem, path on it) of a URL: call it in the process that will use the filesystem.
+    ``private``: a new instance, not fsspec's shared one, so it is closed when dropped."""
     import fsspec
 
-    fs, path = fsspec.core.url_to_fs(url, **(storage_options or {}))
+    options = {**(storage_options or {}), **({"skip_instance_cache": True} if private else {})}
+    fs, path = fsspec.core.url_to_fs(url, **options)
     return fs, path.rstrip("/")
 
 
@@ -185,7 +187,12 @@ def _is_local(fs) -> bool:
 
 
 def load_catalogue(runs: list[str], storage_options: dict | None = None) -> Catalogue:
-    """The kept samples of the runs (local paths or fsspec URLs of run directories or their index.json)."""
+    """The kept samples of the runs (local paths or fsspec URLs of run directories or their index.json).
+
+    The filesystems it opens are its own and closed before it returns, so a DataLoader that forks afterwards
+    hands its workers no open connection (s3fs would close it again from every worker at exit)."""
+    import gc
+
     if not runs:
         raise CatalogueError("no runs given")
     parts, requests, fallbacks = [], 0, []
@@ -195,12 +202,14 @@ def load_catalogue(runs: list[str], storage_options: dict | None = None) -> Cata
         if from_manifests:
             fallbacks.append(run)
         parts.append((table, shard_table))
-    return _assemble(list(runs), parts, requests, fallbacks, storage_options)
+    catalogue = _assemble(list(runs), parts, requests, fallbacks, storage_options)
+    gc.collect()  # the private filesystems' finalizers close their connections here, in this process
+    return catalogue
 
 
 def _read_run(root: str, storage_options: dict | None) -> tuple[pa.Table, list[dict], int, bool]:
     """(kept rows, the shard table, files read, whether it was read from the manifests)."""
-    fs, path = filesystem(root, storage_options)
+    fs, path = filesystem(root, storage_options, private=True)
     try:
         table = _read_parquet(fs, f"{path}/{CATALOGUE}")
     except FileNotFoundError:
@@ -323,7 +332,7 @@ def _sorted(ids: np.ndarray, offsets: np.ndarray) -> bool:
 
 def _weights(run: str, keys: pa.ChunkedArray, storage_options: dict | None) -> np.ndarray | None:
     """Per-row sampling weights from ``RUN/weights.parquet`` (written by ``curate focal``), 0 for keys it lacks."""
-    fs, path = filesystem(run_root(run), storage_options)
+    fs, path = filesystem(run_root(run), storage_options, private=True)
     try:
         table = _read_parquet(fs, f"{path}/weights.parquet")
     except FileNotFoundError:

@@ -27,10 +27,12 @@ releases when its process dies; a download left by a dead process is recognised 
 
 from __future__ import annotations
 
+import concurrent.futures
 import fcntl
 import hashlib
 import os
 import threading
+import time
 from collections import Counter, OrderedDict
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -283,6 +285,11 @@ class ShardReader:
         future = self._pending.pop(shard, None)
         if future is None:
             return None
+        if not future.done():
+            started = time.perf_counter()
+            concurrent.futures.wait([future])
+            self._count("waits", 1)
+            self._count("wait_ms", round((time.perf_counter() - started) * 1000))
         fd = future.result()  # a failed fetch (missing shard …) raises here, for the sample that needed it
         if fd is None:
             self._uncached[shard] = self._submitted.get(shard, self._releases)

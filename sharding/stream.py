@@ -122,11 +122,18 @@ def _parse(name: str, text: str, default):
         if text.lower() not in ("true", "false", "1", "0"):
             raise StreamError(f"stream.{name}={text!r}: true or false")
         return text.lower() in ("true", "1")
-    if isinstance(default, int):
+    if isinstance(default, int):  # 17179869184, or 16e9
         try:
-            return int(float(text)) if text.replace(".", "", 1).replace("e", "", 1).isdigit() else int(text)
+            return int(text)
         except ValueError:
-            raise StreamError(f"stream.{name}={text!r}: an integer") from None
+            pass
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not value.is_integer():
+            raise StreamError(f"stream.{name}={text!r}: an integer")
+        return int(value)
     return text
 
 
@@ -196,8 +203,12 @@ class _Group:
 
     @classmethod
     def of(cls, members: np.ndarray, shard_of_row: np.ndarray) -> _Group:
-        shards, starts, counts = np.unique(shard_of_row[members], return_index=True, return_counts=True)
-        return cls(members.astype(np.int64), shards, starts.astype(np.int64), counts.astype(np.int64))
+        shards = shard_of_row[members]  # ascending: the catalogue's rows are grouped by shard
+        if not len(members):
+            return cls(members.astype(np.int64), shards, np.zeros(0, np.int64), np.zeros(0, np.int64))
+        starts = np.concatenate([[0], np.flatnonzero(np.diff(shards)) + 1]).astype(np.int64)
+        counts = np.diff(np.concatenate([starts, [len(members)]])).astype(np.int64)
+        return cls(members.astype(np.int64), shards[starts], starts, counts)
 
 
 class ShardLocalOrder:
@@ -371,6 +382,9 @@ class Stream:
             shares = np.asarray(weights, np.float64)
         if (shares < 0).any() or shares.sum() <= 0:
             raise StreamError("weights must be ≥ 0 with a positive sum")
+        empty = [str(n) for n, m, w in zip(names, members, shares, strict=True) if w > 0 and not len(m)]
+        if empty:
+            raise StreamError(f"no kept samples in {self.by} {', '.join(empty)}, which has a positive weight")
         return [str(n) for n in names], members, shares / shares.sum()
 
     def schedule(self) -> Schedule:

@@ -22,48 +22,47 @@ from torch.utils.data import IterableDataset, get_worker_info
 from sharding.stream import Stream
 
 
-def _empty(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
-    """An uninitialised tensor, in shared memory when in a DataLoader worker (as ``default_collate`` makes it), so
-    that handing it to the main process copies nothing."""
-    if get_worker_info() is None:
-        return torch.empty(shape, dtype=dtype)
-    like = torch.empty(0, dtype=dtype)
-    storage = like._typed_storage()._new_shared(int(np.prod(shape)), device=like.device)
-    return like.new(storage).resize_(*shape)
-
-
-def _stacked(arrays: list[np.ndarray], dtype: torch.dtype, channels_first: bool = False) -> torch.Tensor:
-    """One B×… tensor of equally shaped arrays (H×W×C → C×H×W when ``channels_first``), each copied once."""
-    shape = arrays[0].shape[2:] + arrays[0].shape[:2] if channels_first else arrays[0].shape
-    out = _empty((len(arrays), *shape), dtype)
-    target = out.numpy()
-    for i, array in enumerate(arrays):
-        target[i] = np.moveaxis(array, 2, 0) if channels_first else array
+def _allocate(specs: dict[str, tuple[tuple[int, ...], torch.dtype]]) -> dict[str, torch.Tensor]:
+    """Uninitialised tensors of these shapes and dtypes, all views of one block of memory — shared memory in a
+    DataLoader worker (as ``default_collate`` allocates it), so that handing the batch to the main process passes
+    one segment and copies nothing."""
+    layout, total = {}, 0
+    for name, (shape, dtype) in specs.items():
+        size = torch.empty(0, dtype=dtype).element_size()
+        total = -(-total // 64) * 64  # every tensor 64-byte aligned
+        layout[name] = (shape, dtype, total // size)
+        total += int(np.prod(shape)) * size
+    in_worker = get_worker_info() is not None
+    storage = torch.UntypedStorage._new_shared(max(total, 1)) if in_worker else torch.UntypedStorage(max(total, 1))
+    out = {}
+    for name, (shape, dtype, offset) in layout.items():
+        strides = tuple(int(np.prod(shape[i + 1:])) for i in range(len(shape)))
+        out[name] = torch.empty(0, dtype=dtype).set_(storage, offset, shape, strides)
     return out
 
 
 def collate(samples: list[dict], batch_index: int) -> dict:
-    """Stack a batch: rgb uint8 B×3×H×W, depth float32 B×H×W (NaN unknown, +inf sky), K B×3×3, masks, meta."""
+    """Stack a batch: rgb uint8 B×3×H×W, depth float32 B×H×W (NaN unknown, +inf sky), K B×3×3, masks, meta.
+
+    ``rgb`` is in ``torch.channels_last`` memory format (a B×3×H×W view of the images' own B×H×W×3 bytes: no
+    transpose on the CPU; convolutions take it as it is, ``.contiguous()`` gives NCHW strides if needed). Every
+    tensor of the batch is a view of one block of memory (see `_allocate`)."""
     shapes = {s["depth"].shape for s in samples}
     if len(shapes) > 1:
         raise ValueError(f"samples of different sizes {sorted(shapes)} in one batch: augment to a fixed size")
-    depth = _stacked([s["depth"] for s in samples], torch.float32)
-    valid, sky = _empty(depth.shape, torch.bool), _empty(depth.shape, torch.bool)
-    np.isfinite(depth.numpy(), out=valid.numpy())
-    np.isposinf(depth.numpy(), out=sky.numpy())
-    return {
-        "rgb": _stacked([s["rgb"] for s in samples], torch.uint8, channels_first=True),
-        "depth": depth,
-        "intrinsics": torch.from_numpy(np.stack([s["intrinsics"] for s in samples])),
-        "valid_mask": valid,
-        "sky_mask": sky,
-        "metric": torch.tensor([bool(s["metric"]) for s in samples]),
-        "label_type": [s["label_type"] for s in samples],
-        "key": [s["key"] for s in samples],
-        "source": [s["source"] for s in samples],
-        "position": torch.tensor([s["position"] for s in samples]),
-        "batch_index": batch_index,
-    }
+    n, (h, w) = len(samples), samples[0]["depth"].shape
+    t = _allocate({"rgb": ((n, h, w, 3), torch.uint8), "depth": ((n, h, w), torch.float32),
+                   "valid_mask": ((n, h, w), torch.bool), "sky_mask": ((n, h, w), torch.bool),
+                   "intrinsics": ((n, 3, 3), torch.float64), "metric": ((n,), torch.bool),
+                   "position": ((n,), torch.int64)})
+    arrays = {name: tensor.numpy() for name, tensor in t.items()}
+    for i, s in enumerate(samples):
+        arrays["rgb"][i], arrays["depth"][i], arrays["intrinsics"][i] = s["rgb"], s["depth"], s["intrinsics"]
+        arrays["metric"][i], arrays["position"][i] = bool(s["metric"]), s["position"]
+    np.isfinite(arrays["depth"], out=arrays["valid_mask"])
+    np.equal(arrays["depth"], np.inf, out=arrays["sky_mask"])
+    return {**t, "rgb": t["rgb"].permute(0, 3, 1, 2), "label_type": [s["label_type"] for s in samples],
+            "key": [s["key"] for s in samples], "source": [s["source"] for s in samples], "batch_index": batch_index}
 
 
 class TorchStream(IterableDataset):

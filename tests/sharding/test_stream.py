@@ -10,7 +10,7 @@ from manifests.read import read_manifests
 from sharding.augment import Augment
 from sharding.format import ShardFormatError
 from sharding.shard_io import ShardCache
-from sharding.stream import Schedule, Stream, StreamError
+from sharding.stream import Schedule, Stream, StreamError, StreamOptions
 from tests.conftest import run_cli, small_run
 
 
@@ -165,6 +165,12 @@ def test_bad_arguments_name_what_is_allowed(two_runs):
         Stream([two_runs[0]], by="camera")
     with pytest.raises(StreamError, match="2 weights for 1 groups"):
         Stream([two_runs[0]], weights=[0.5, 0.5])
+    with pytest.raises(StreamError, match=r"stream.max_open=0: an integer ≥ 1"):
+        Stream([two_runs[0]], max_open=0)
+    with pytest.raises(StreamError, match="allowed keys: stream.block_shards, stream.max_open"):
+        StreamOptions.from_sets(["stream.cache_size=1"])
+    assert StreamOptions.from_sets(["stream.cache_bytes=16e9", "stream.verify=false"]) == StreamOptions(
+        cache_bytes=16_000_000_000, verify=False)
 
 
 def test_cli_stream_prints_the_order_and_the_realised_mix(two_runs):
