@@ -31,6 +31,7 @@ from sharding.catalogue import CATALOGUE, write_catalogue  # noqa: E402
 
 SOURCES = ("argoverse2", "hypersim", "tartanair", "waymo", "synthetic")
 KEPT_SHARE = 0.95  # the rest are dropped rows, which the catalogue leaves out
+IMPORTED = {"cpu": 0.0, "rss": 0}
 
 
 def simulate(run_dir: str, rows: int, shards: int, seed: int = 0) -> list[dict]:
@@ -74,8 +75,13 @@ def simulate(run_dir: str, rows: int, shards: int, seed: int = 0) -> list[dict]:
 def measure(run_dir: str, what: str) -> dict:
     """(In a child pinned to one core.) Time and peak RSS of loading, or of a Stream and its first batches."""
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    import fsspec.implementations.local  # noqa: F401 - imported by every load: not part of its cost
+
     from sharding.catalogue import load_catalogue
     from sharding.stream import Stream
+
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    IMPORTED.update(cpu=usage.ru_utime + usage.ru_stime, rss=peak_rss_kb())
 
     started = time.perf_counter()
     if what == "stream":
@@ -90,8 +96,21 @@ def measure(run_dir: str, what: str) -> dict:
     else:
         catalogue = load_catalogue([run_dir])
         result = {"seconds": time.perf_counter() - started, "rows": len(catalogue), "files": catalogue.requests}
-    result["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    result["peak_rss_gb"] = peak_rss_kb() / 2**20
+    result["cpu_seconds"] = usage.ru_utime + usage.ru_stime - IMPORTED["cpu"]
+    result["imports_gb"] = IMPORTED["rss"] / 2**20
     return result
+
+
+def peak_rss_kb() -> int:
+    """This process's peak resident memory since it started (VmHWM: unlike ru_maxrss, not inherited from the
+    process that forked it)."""
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
 def child(run_dir: str, what: str) -> dict:
@@ -127,19 +146,22 @@ def main() -> None:
         size = os.path.getsize(os.path.join(run_dir, CATALOGUE))
         print(f"finalize writes {CATALOGUE}: {time.perf_counter() - started:.1f} s, {size / 2**20:.0f} MiB")
         loaded = child(run_dir, "catalogue")
-        print(f"load the catalogue, one core: {loaded['seconds']:.2f} s {verdict(loaded['seconds'], 10)}; peak RSS "
-              f"{loaded['peak_rss_gb']:.2f} GB {verdict(loaded['peak_rss_gb'], 2)}; {loaded['rows']:,} kept rows; "
-              f"{loaded['files']} file read")
+        print(f"load the catalogue, one core: {loaded['seconds']:.2f} s {verdict(loaded['seconds'], 10)}, of which "
+              f"{loaded['cpu_seconds']:.2f} s on the CPU {verdict(loaded['cpu_seconds'], 10)} (they differ by the time "
+              f"spent waiting for the core on a busy machine); peak RSS {loaded['peak_rss_gb']:.2f} GB "
+              f"{verdict(loaded['peak_rss_gb'], 2)} (of which {loaded['imports_gb']:.2f} GB the imports); "
+              f"{loaded['rows']:,} kept rows; {loaded['files']} file read")
         stream = child(run_dir, "stream")
-        print(f"Stream over it (by source), one core: built in {stream['seconds']:.2f} s, peak RSS "
+        print(f"Stream over it (by source), one core: built in {stream['seconds']:.2f} s "
+              f"({stream['cpu_seconds']:.2f} s of CPU, loading included), peak RSS "
               f"{stream['peak_rss_gb']:.2f} GB; 32 batches of 64 (start and middle of the epoch) in "
               f"{stream['batches_seconds'] * 1000:.0f} ms")
         if not args.no_fallback:
             os.rename(os.path.join(run_dir, CATALOGUE), os.path.join(run_dir, CATALOGUE + ".aside"))
             fallback = child(run_dir, "manifests")
             print(f"for comparison, from the {args.shards:,} manifests (runs without a catalogue file): "
-                  f"{fallback['seconds']:.2f} s, peak RSS {fallback['peak_rss_gb']:.2f} GB, {fallback['files']:,} "
-                  "files read")
+                  f"{fallback['seconds']:.2f} s ({fallback['cpu_seconds']:.2f} s of CPU), peak RSS "
+                  f"{fallback['peak_rss_gb']:.2f} GB, {fallback['files']:,} files read")
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import os
 import posixpath
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -105,8 +106,10 @@ def write_catalogue(run_dir: str, markers: list[dict]) -> str:
     fs, root = filesystem(run_dir)
     names = sorted(m["manifest"] for m in markers)
     shards = sorted((s for m in markers for s in m["shards"]), key=lambda s: s["name"])
-    table = _kept_rows(fs, root, names)
-    table = table.take(pa.array(_canonical_order(table["shard"], table["offset"])))
+    table = pa.concat_tables([_conform(pa.table({c: pa.array([], pa.string()) for c in ("key", "shard")})),
+                              *_kept_rows(fs, root, names)], promote_options="permissive")
+    codes, _ = _sorted_codes(table["shard"])
+    table = table.take(pa.array(np.lexsort((table["offset"].to_numpy(zero_copy_only=False), codes))))
     meta = {"format": FORMAT, "manifests": names, "rows": table.num_rows,
             "shards": [{"name": s["name"], "bytes": s["bytes"], "sha256": s.get("sha256", "")} for s in shards]}
     table = table.replace_schema_metadata({"curate": json.dumps(meta)})
@@ -123,9 +126,8 @@ def write_catalogue(run_dir: str, markers: list[dict]) -> str:
     return path
 
 
-def _kept_rows(fs, root: str, manifests: list[str]) -> pa.Table:
-    """The kept, stored rows of the listed manifests, with the catalogue's columns (crc32 null if absent)."""
-    parts = []
+def _kept_rows(fs, root: str, manifests: list[str]) -> Iterator[pa.Table]:
+    """The kept, stored rows of each listed manifest in turn, with the catalogue's columns (crc32 null if absent)."""
     for name in manifests:
         path = f"{root}/manifests/{name}"
         try:
@@ -141,30 +143,28 @@ def _kept_rows(fs, root: str, manifests: list[str]) -> pa.Table:
         if missing:
             raise CatalogueError(f"{path}: not a curate manifest (no column {', '.join(missing)})")
         keep = pc.and_(pc.equal(table["status"], "kept"), pc.is_valid(table["offset"]))
-        table = table.filter(pc.fill_null(keep, False))
-        parts.append(_conform(table))
-    if not parts:
-        return _conform(pa.table({c: pa.array([], pa.string()) for c in ("key", "shard")}))
-    return pa.concat_tables(parts)
+        yield _conform(table.filter(pc.fill_null(keep, False)))
+
+
+DICTIONARY = pa.dictionary(pa.int32(), pa.string())
 
 
 def _conform(table: pa.Table) -> pa.Table:
+    """The catalogue's columns and types (shard and source dictionary-encoded: a code per row, not a string)."""
     n = table.num_rows
-    types = {"key": pa.string(), "source": pa.string(), "shard": pa.string(), "offset": pa.int64(),
+    types = {"key": pa.string(), "source": DICTIONARY, "shard": DICTIONARY, "offset": pa.int64(),
              "size": pa.int64(), "crc32": pa.int64(), "fx_norm": pa.float64()}
     columns = {}
     for name, kind in types.items():
-        column = table[name] if name in table.column_names else pa.nulls(n, kind)
-        columns[name] = column.cast(kind) if column.type != kind else column
+        column = table[name] if name in table.column_names else pa.chunked_array([pa.nulls(n, pa.string())
+                                                                                  if kind == DICTIONARY else
+                                                                                  pa.nulls(n, kind)])
+        if kind == DICTIONARY and not pa.types.is_dictionary(column.type):
+            column = pc.dictionary_encode(column.cast(pa.string()))
+        elif kind != DICTIONARY and column.type != kind:
+            column = column.cast(kind)
+        columns[name] = column
     return pa.table(columns)
-
-
-def _canonical_order(shard: pa.ChunkedArray | pa.Array, offset) -> np.ndarray:
-    """Row order by (shard name, offset): stable, vectorised (the names are ranked once, not per row)."""
-    codes, names = _codes(shard)
-    rank = np.argsort(np.argsort(np.array(names, dtype=object), kind="stable"), kind="stable")
-    offsets = np.asarray(offset.to_numpy(zero_copy_only=False) if hasattr(offset, "to_numpy") else offset)
-    return np.lexsort((offsets, rank[codes] if len(codes) else codes))
 
 
 def _codes(column) -> tuple[np.ndarray, list[str]]:
@@ -189,62 +189,85 @@ def _is_local(fs) -> bool:
 def load_catalogue(runs: list[str], storage_options: dict | None = None) -> Catalogue:
     """The kept samples of the runs (local paths or fsspec URLs of run directories or their index.json).
 
-    The filesystems it opens are its own and closed before it returns, so a DataLoader that forks afterwards
-    hands its workers no open connection (s3fs would close it again from every worker at exit)."""
+    Read a piece at a time (a row group of the catalogue file, or one manifest), each turned into compact columns
+    at once, so memory peaks near the result's size. The filesystems it opens are its own and closed before it
+    returns, so a DataLoader that forks afterwards hands its workers no open connection (s3fs would close it
+    again from every worker at exit)."""
     import gc
 
     if not runs:
         raise CatalogueError("no runs given")
-    parts, requests, fallbacks = [], 0, []
-    for run in runs:
-        table, shard_table, reads, from_manifests = _read_run(run_root(run), storage_options)
+    shards: list[tuple[str, int, int, str]] = []  # name, run, bytes, sha256
+    columns: dict[str, list] = {}
+    keys, sources, requests, fallbacks = [], [], 0, []
+    for run_index, run in enumerate(runs):
+        fs, path = filesystem(run_root(run), storage_options, private=True)
+        pieces, table, reads, from_manifests = _run_pieces(fs, path, run_root(run))
         requests += reads
         if from_manifests:
             fallbacks.append(run)
-        parts.append((table, shard_table))
-    catalogue = _assemble(list(runs), parts, requests, fallbacks, storage_options)
+        part, run_keys, run_sources = _run_columns(pieces, table, len(shards))
+        weights = _weights(fs, path, run_keys)
+        requests += weights is not None
+        part.update(run=np.full(len(part["shard"]), run_index, np.int16), weight=weights)
+        shards += [(name, run_index, size, sha) for name, size, sha in table]
+        for name, array in part.items():
+            columns.setdefault(name, []).append(array)
+        keys += run_keys.chunks
+        sources += run_sources.chunks
+        del fs
+    catalogue = _assemble(list(runs), shards, columns, keys, sources, requests, fallbacks)
     gc.collect()  # the private filesystems' finalizers close their connections here, in this process
     return catalogue
 
 
-def _read_run(root: str, storage_options: dict | None) -> tuple[pa.Table, list[dict], int, bool]:
-    """(kept rows, the shard table, files read, whether it was read from the manifests)."""
-    fs, path = filesystem(root, storage_options, private=True)
+def _run_pieces(fs, path: str, root: str):
+    """(an iterator of the run's tables of kept rows, its shard table [(name, bytes, sha256)], files read,
+    whether they are its manifests rather than its catalogue file)."""
     try:
-        table = _read_parquet(fs, f"{path}/{CATALOGUE}")
+        parquet = _open_parquet(fs, f"{path}/{CATALOGUE}")
     except FileNotFoundError:
-        table = None
-    if table is not None:
-        meta = json.loads((table.schema.metadata or {}).get(b"curate", b"{}"))
-        if meta.get("format") != FORMAT or meta.get("rows") != table.num_rows:
+        parquet = None
+    if parquet is not None:
+        meta = json.loads((parquet.schema_arrow.metadata or {}).get(b"curate", b"{}"))
+        if meta.get("format") != FORMAT or meta.get("rows") != parquet.metadata.num_rows:
             raise CatalogueError(f"{root}/{CATALOGUE}: not a complete {FORMAT} file (rewrite it: curate filter RUN)")
-        return _conform(table), meta["shards"], 1, False
+        pieces = (_conform(_row_group(parquet, i, root)) for i in range(parquet.num_row_groups))
+        return pieces, _shard_table(meta.get("shards"), f"{root}/{CATALOGUE}"), 1, False
     index = _read_json(fs, f"{path}/index.json", root)
+    if not isinstance(index, dict):
+        raise CatalogueError(f"{root}/index.json: not an object")
     manifests, reads = index.get("manifests"), 2
     if manifests is None:
         manifests, marker_reads = _marker_manifests(fs, path)
         reads += marker_reads
-    rows = _kept_rows(fs, path, sorted(manifests))
-    shards = index.get("shards")
-    if not isinstance(shards, list):
-        raise CatalogueError(f"{root}/index.json: no shard list")
-    return rows, _shard_table_from_index(shards, root), reads + len(manifests), True
+    return (_kept_rows(fs, path, sorted(manifests)), _shard_table(index.get("shards"), f"{root}/index.json"),
+            reads + len(manifests), True)
 
 
-def _shard_table_from_index(shards: list, root: str) -> list[dict]:
+def _row_group(parquet: pq.ParquetFile, i: int, root: str) -> pa.Table:
     try:
-        return [{"name": s["name"], "bytes": int(s["bytes"]), "sha256": s.get("sha256", "")} for s in shards]
+        return parquet.read_row_group(i)
+    except (pa.ArrowException, OSError, ValueError) as exc:
+        raise CatalogueError(f"{root}/{CATALOGUE}: unreadable: {exc}") from None
+
+
+def _shard_table(shards, where: str) -> list[tuple[str, int, str]]:
+    if not isinstance(shards, list):
+        raise CatalogueError(f"{where}: no shard list")
+    try:
+        return sorted((str(s["name"]), int(s["bytes"]), str(s.get("sha256", ""))) for s in shards)
     except (KeyError, TypeError, ValueError) as exc:
-        raise CatalogueError(f"{root}/index.json: a shard entry without name or bytes ({exc})") from None
+        raise CatalogueError(f"{where}: a shard entry without name or bytes ({exc})") from None
 
 
-def _read_parquet(fs, path: str) -> pa.Table:
+def _open_parquet(fs, path: str) -> pq.ParquetFile:
     if _is_local(fs):
         source = pa.memory_map(path)  # FileNotFoundError passes through
     else:
         source = pa.BufferReader(fs.cat_file(path))
     try:
-        return pq.read_table(source)
+        return pq.ParquetFile(source)
     except (pa.ArrowException, OSError, ValueError) as exc:
         raise CatalogueError(f"{path}: unreadable: {exc}") from None
 
@@ -274,55 +297,78 @@ def _marker_manifests(fs, path: str) -> tuple[list[str], int]:
     return manifests, len(names) + 1
 
 
-def _assemble(runs, parts, requests, fallbacks, storage_options) -> Catalogue:
-    shard_names, shard_run, shard_bytes, shard_sha = [], [], [], []
-    columns = {name: [] for name in ("shard", "offset", "size", "crc32", "run", "fx_norm")}
+def _run_columns(pieces, table: list[tuple[str, int, str]], first: int):
+    """A run's rows as compact numpy columns in canonical order, with its keys and sources (Arrow). Shard ids
+    count from ``first`` in name order; a shard that the rows name but the shard table lacks is added."""
+    ids_of = {name: first + i for i, (name, _, _) in enumerate(table)}
+    parts: dict[str, list] = {}
     keys, sources = [], []
-    for run_index, (table, shards) in enumerate(parts):
-        codes, names = _codes(table["shard"])
-        known = {s["name"]: s for s in shards or []}
-        order = np.argsort(np.array(names, dtype=object), kind="stable") if names else np.zeros(0, np.int64)
-        rank = np.empty(len(names), np.int64)
-        rank[order] = np.arange(len(names))
-        first = len(shard_names)
-        for i in order:
-            record = known.get(names[i], {})
-            shard_names.append(names[i])
-            shard_run.append(run_index)
-            shard_bytes.append(int(record.get("bytes", -1)))
-            shard_sha.append(str(record.get("sha256", "")))
-        ids = first + rank[codes] if len(codes) else codes
-        offsets = table["offset"].to_numpy(zero_copy_only=False).astype(np.int64)
-        if not _sorted(ids, offsets):  # a catalogue file is stored sorted: nothing to do
-            order_rows = np.lexsort((offsets, ids))
-            table, ids, offsets = table.take(pa.array(order_rows)), ids[order_rows], offsets[order_rows]
-        columns["shard"].append(ids.astype(np.int32))
-        columns["offset"].append(offsets)
-        columns["size"].append(table["size"].to_numpy(zero_copy_only=False).astype(np.int64))
-        columns["crc32"].append(pc.fill_null(table["crc32"], NO_CRC).to_numpy(zero_copy_only=False).astype(np.int64))
-        columns["run"].append(np.full(table.num_rows, run_index, np.int16))
-        columns["fx_norm"].append(pc.fill_null(table["fx_norm"], np.nan).to_numpy(zero_copy_only=False))
-        keys.append(table["key"])
-        sources.append(table["source"])
-        weights = _weights(runs[run_index], table["key"], storage_options)
-        requests += weights is not None
-        columns.setdefault("weight", []).append(np.ones(table.num_rows) if weights is None else weights)
-    merged = {k: np.concatenate(v) for k, v in columns.items()}
-    key = pa.concat_arrays([c for chunked in keys for c in chunked.chunks]) if any(
-        chunked.num_chunks for chunked in keys) else pa.array([], pa.string())
-    source_codes, source_names = _codes(pa.chunked_array([c for s in sources for c in s.chunks], pa.string()))
-    order = np.argsort(np.array(source_names, dtype=object), kind="stable") if source_names else np.zeros(0, int)
-    rank = np.empty(len(source_names), np.int64)
-    rank[order] = np.arange(len(source_names))
-    shard_rows = np.searchsorted(merged["shard"], np.arange(len(shard_names) + 1)).astype(np.int64)
+    for piece in pieces:
+        codes, names = _codes(piece["shard"])
+        for name in names:
+            if name not in ids_of:
+                ids_of[name] = first + len(table)
+                table.append((name, -1, ""))
+        lookup = np.array([ids_of[name] for name in names], np.int32)
+        parts.setdefault("shard", []).append(lookup[codes] if len(codes) else codes.astype(np.int32))
+        parts.setdefault("offset", []).append(np.asarray(piece["offset"].to_numpy(zero_copy_only=False), np.int64))
+        parts.setdefault("size", []).append(np.asarray(piece["size"].to_numpy(zero_copy_only=False), np.int32))
+        parts.setdefault("crc32", []).append(
+            np.asarray(pc.fill_null(piece["crc32"], NO_CRC).to_numpy(zero_copy_only=False), np.int64))
+        parts.setdefault("focal_bin", []).append(
+            focal_bin_index(pc.fill_null(piece["fx_norm"], np.nan).to_numpy(zero_copy_only=False)).astype(np.int16))
+        keys += piece["key"].chunks
+        sources += piece["source"].chunks
+    names = {"shard": np.int32, "offset": np.int64, "size": np.int32, "crc32": np.int64, "focal_bin": np.int16}
+    part = {name: _concatenate(parts.get(name, []), dtype) for name, dtype in names.items()}
+    keys = pa.chunked_array(keys, pa.string())
+    sources = pa.chunked_array(sources, DICTIONARY)
+    if sorted(table) != table:  # shards the table lacked: back into name order
+        order = sorted(range(len(table)), key=lambda i: table[i][0])
+        remap = np.empty(len(table), np.int32)
+        remap[order] = first + np.arange(len(table), dtype=np.int32)
+        part["shard"] = remap[part["shard"] - first]
+        table[:] = [table[i] for i in order]
+    if not _sorted(part["shard"], part["offset"]):  # a catalogue file is stored sorted: nothing to do
+        order = np.lexsort((part["offset"], part["shard"]))
+        part = {name: array[order] for name, array in part.items()}
+        rows = pa.array(order)
+        keys, sources = keys.take(rows), sources.take(rows)
+    return part, keys, sources
+
+
+def _assemble(runs, shards, columns, keys, sources, requests, fallbacks) -> Catalogue:
+    merged = {name: _concatenate(arrays, arrays[0].dtype) for name, arrays in columns.items() if name != "weight"}
+    n = len(merged["shard"])
+    if all(w is None for w in columns["weight"]):
+        weight = np.broadcast_to(np.float32(1), (n,))  # no weights.parquet: 1 each, no memory
+    else:
+        weight = _concatenate([np.ones(len(r), np.float32) if w is None else w
+                               for w, r in zip(columns["weight"], columns["run"], strict=True)], np.float32)
+    source_codes, source_names = _sorted_codes(pa.chunked_array(sources, DICTIONARY))
+    shard_rows = np.searchsorted(merged["shard"], np.arange(len(shards) + 1)).astype(np.int64)
     return Catalogue(
-        runs=runs, run_roots=[run_root(r) for r in runs], shard_names=shard_names,
-        shard_run=np.array(shard_run, np.int16), shard_bytes=np.array(shard_bytes, np.int64), shard_sha256=shard_sha,
-        shard_rows=shard_rows, shard=merged["shard"], offset=merged["offset"], size=merged["size"],
-        crc32=merged["crc32"], key=key, run=merged["run"],
-        source=(rank[source_codes] if len(source_codes) else source_codes).astype(np.int16),
-        source_names=[source_names[i] for i in order], focal_bin=focal_bin_index(merged["fx_norm"]).astype(np.int16),
-        weight=merged["weight"], requests=requests, fallbacks=fallbacks)
+        runs=runs, run_roots=[run_root(r) for r in runs], shard_names=[s[0] for s in shards],
+        shard_run=np.array([s[1] for s in shards], np.int16), shard_bytes=np.array([s[2] for s in shards], np.int64),
+        shard_sha256=[s[3] for s in shards], shard_rows=shard_rows, shard=merged["shard"], offset=merged["offset"],
+        size=merged["size"], crc32=merged["crc32"], key=pa.chunked_array(keys, pa.string()), run=merged["run"],
+        source=source_codes.astype(np.int16), source_names=source_names, focal_bin=merged["focal_bin"],
+        weight=weight, requests=requests, fallbacks=fallbacks)
+
+
+def _sorted_codes(column) -> tuple[np.ndarray, list[str]]:
+    """Codes (int64 per row) of a string or dictionary column into its distinct values, sorted."""
+    codes, values = _codes(column)
+    order = np.argsort(np.array(values, dtype=object), kind="stable") if values else np.zeros(0, np.int64)
+    rank = np.empty(len(values), np.int64)
+    rank[order] = np.arange(len(values))
+    return (rank[codes] if len(codes) else codes), [values[i] for i in order]
+
+
+def _concatenate(arrays: list[np.ndarray], dtype) -> np.ndarray:
+    if not arrays:
+        return np.zeros(0, dtype)
+    return arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
 
 
 def _sorted(ids: np.ndarray, offsets: np.ndarray) -> bool:
@@ -330,13 +376,14 @@ def _sorted(ids: np.ndarray, offsets: np.ndarray) -> bool:
     return bool(np.all((step > 0) | ((step == 0) & (advance > 0))))
 
 
-def _weights(run: str, keys: pa.ChunkedArray, storage_options: dict | None) -> np.ndarray | None:
+def _weights(fs, path: str, keys: pa.ChunkedArray) -> np.ndarray | None:
     """Per-row sampling weights from ``RUN/weights.parquet`` (written by ``curate focal``), 0 for keys it lacks."""
-    fs, path = filesystem(run_root(run), storage_options, private=True)
     try:
-        table = _read_parquet(fs, f"{path}/weights.parquet")
+        table = _open_parquet(fs, f"{path}/weights.parquet").read()
     except FileNotFoundError:
         return None
+    except (pa.ArrowException, OSError, ValueError) as exc:
+        raise CatalogueError(f"{path}/weights.parquet: unreadable: {exc}") from None
     index = pc.index_in(keys, value_set=table["key"].combine_chunks())
-    found = pc.take(table["weight"], pc.fill_null(index, 0)).to_numpy(zero_copy_only=False).astype(np.float64)
-    return np.where(pc.is_valid(index).to_numpy(zero_copy_only=False), found, 0.0)
+    found = pc.take(table["weight"], pc.fill_null(index, 0)).to_numpy(zero_copy_only=False).astype(np.float32)
+    return np.where(pc.is_valid(index).to_numpy(zero_copy_only=False), found, np.float32(0))

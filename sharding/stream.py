@@ -196,7 +196,7 @@ class _LRU(OrderedDict):
 class _Group:
     """A group's samples (catalogue rows, ascending, so grouped by shard) and its runs of rows per shard."""
 
-    members: np.ndarray     # int64 rows
+    members: np.ndarray     # rows (int32 below 2³¹ rows)
     shards: np.ndarray      # the shards holding its samples, ascending
     starts: np.ndarray      # index in ``members`` of each shard's first sample
     counts: np.ndarray      # samples in each shard
@@ -205,10 +205,10 @@ class _Group:
     def of(cls, members: np.ndarray, shard_of_row: np.ndarray) -> _Group:
         shards = shard_of_row[members]  # ascending: the catalogue's rows are grouped by shard
         if not len(members):
-            return cls(members.astype(np.int64), shards, np.zeros(0, np.int64), np.zeros(0, np.int64))
+            return cls(members, shards, np.zeros(0, np.int64), np.zeros(0, np.int64))
         starts = np.concatenate([[0], np.flatnonzero(np.diff(shards)) + 1]).astype(np.int64)
         counts = np.diff(np.concatenate([starts, [len(members)]])).astype(np.int64)
-        return cls(members.astype(np.int64), shards[starts], starts, counts)
+        return cls(members, shards[starts], starts, counts)
 
 
 class ShardLocalOrder:
@@ -359,16 +359,16 @@ class Stream:
     def _groups(self, weights):
         cat = self.catalogue
         if self.by == "run":
-            labels, names = cat.run.astype(np.int64), list(cat.runs)
+            labels, names = cat.run, list(cat.runs)
         elif self.by == "source":
-            labels, names = cat.source.astype(np.int64), list(cat.source_names)
-            present = sorted(set(np.unique(labels).tolist()))
-            names = [names[i] for i in present]
-            labels = np.searchsorted(np.array(present), labels)
+            labels, names = cat.source, list(cat.source_names)
         else:
-            names = sorted(set(cat.focal_bin.tolist()))
-            labels = np.searchsorted(np.array(names), cat.focal_bin)
-        members = [np.flatnonzero(labels == g) for g in range(len(names))]
+            present = np.unique(cat.focal_bin)
+            lookup = np.zeros(int(present.max()) + 1 if len(present) else 1, np.int16)
+            lookup[present] = np.arange(len(present))
+            labels, names = lookup[cat.focal_bin], present.tolist()
+        index = np.int32 if len(labels) < 2**31 else np.int64
+        members = [np.flatnonzero(labels == g).astype(index) for g in range(len(names))]
         if weights is None:  # natural shares; per-sample weights (weights.parquet) when grouping by focal bin
             shares = np.array([cat.weight[m].sum() if self.by == "focal" else len(m) for m in members], np.float64)
         elif isinstance(weights, dict):
