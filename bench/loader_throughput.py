@@ -58,6 +58,12 @@ BATCH = 8
 BUCKET = "bench"
 
 
+def cpu_seconds() -> float:
+    """CPU time of this process (all threads) and of its finished children (DataLoader workers and theirs)."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
 def single_threaded() -> None:
     cv2.setNumThreads(1)
     OpenEXR.set_global_thread_count(1)
@@ -175,7 +181,8 @@ def stream_one(runs: list[str], **options) -> tuple[int, float]:
     n = sum(1 for _ in stream)
     elapsed = time.perf_counter() - started
     stats = stream.io_stats()
-    STALLS.append({"waits": stats.get("waits", 0), "wait_ms": stats.get("wait_ms", 0)})
+    if "fetches" in stats:  # a remote run
+        STALLS.append({"waits": stats.get("waits", 0), "wait_ms": stats.get("wait_ms", 0)})
     stream.close()
     return n, elapsed
 
@@ -227,10 +234,6 @@ def verdict(value: float, target: float, at_least: bool = True) -> str:
     return f"(target {'≥' if at_least else '≤'} {target:g}) {'PASS' if ok else 'FAIL'}"
 
 
-def median_rate(results: list[tuple[int, float]]) -> float:
-    return statistics.median(n / seconds for n, seconds in results)
-
-
 def locality(run_dir: str) -> list[tuple[str, float, float, float]]:
     """Per block size: P(neighbouring positions share a scene), scenes per batch of 8, shards per 32 positions."""
     rows = []
@@ -256,7 +259,7 @@ def main() -> None:
     parser.add_argument("--copies", type=int, default=12, help="Copies of each under new keys.")
     parser.add_argument("--shards", type=int, default=16)
     parser.add_argument("--handle-shards", type=int, default=64, help="Shards of the handle and cache check.")
-    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--delay", type=float, default=0.020, help="Seconds the proxy adds before each response.")
     parser.add_argument("--corpus", default=None, help="Keep the two corpora in this folder and reuse them on the "
                         "next run (default: a temporary folder, removed).")
@@ -273,85 +276,115 @@ def main() -> None:
               f"shards; handle check: {read_index(small)['num_shards']} shards (built in "
               f"{time.perf_counter() - started:.0f} s)")
         if args.store == "local":
-            report_local(run_dir, small, args, work)
+            report(run_dir, small, args, work, None)
         else:
             with loopback_s3(args.delay) as store:
-                report_s3(run_dir, small, args, work, store)
+                report(run_dir, small, args, work, store)
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
 
-def report_local(run_dir: str, small: str, args, work: str) -> dict:
-    urls = [f"{run_dir}/shards/{n}" for n in shard_names(run_dir)]
-    results = {k: [] for k in ("floor", "wds", "stream", "unchecked", "torch2", "wds2")}
+def loaders(run_dir: str, work: str, store, memory: str) -> dict:
+    """Name → a function that streams the corpus once and returns (samples, seconds)."""
+    local_urls = [f"{run_dir}/shards/{n}" for n in shard_names(run_dir)]
+    measures = {
+        "floor": lambda: decode_floor(run_dir),
+        "wds": lambda: webdataset_one(local_urls),
+        "stream": lambda: stream_one([run_dir]),
+        "unchecked": lambda: stream_one([run_dir], verify=False),
+        "wds2": lambda: webdataset_workers(local_urls),
+        "torch2": lambda: torch_stream_workers([run_dir]),
+    }
+    if store is not None:
+        remote, presigned = upload(store, run_dir, BUCKET)
+        urls = [f"pipe:curl -s -f '{url}'" for url in presigned]
+        options = store.storage_options()
+        measures.update({
+            "s3 stream": lambda: stream_one([remote], cache_dir=tempfile.mkdtemp(dir=work), storage_options=options),
+            "s3 wds": lambda: webdataset_one(urls),
+            "s3 torch2": lambda: torch_stream_workers([remote], memory, cache_dir=tempfile.mkdtemp(dir=work),
+                                                      storage_options=options),
+            "s3 wds2": lambda: webdataset_workers(urls)})
+    return measures
+
+
+def report(run_dir: str, small: str, args, work: str, store) -> None:
+    """Every loader once per round, interleaved; each ratio is the median over rounds of that round's ratio."""
+    memory = os.path.join(work, "memory")
+    os.makedirs(memory)
+    measures = loaders(run_dir, work, store, memory)
+    rates = {name: [] for name in measures}
+    cpu_rates = {name: [] for name in measures}
+    traffic = {name: [] for name in measures}
     for _ in range(args.rounds):
-        results["floor"].append(decode_floor(run_dir))
-        results["wds"].append(webdataset_one(urls))
-        results["stream"].append(stream_one([run_dir]))
-        results["unchecked"].append(stream_one([run_dir], verify=False))
-        results["wds2"].append(webdataset_workers(urls))
-        results["torch2"].append(torch_stream_workers([run_dir]))
-    rate = {k: median_rate(v) for k, v in results.items()}
-    print(f"\nlocal, one process, medians of {args.rounds} (samples/s):")
-    print(f"  decode-only floor (JPEG + EXR)      {rate['floor']:7.1f}")
-    print(f"  plain webdataset + decode + crop    {rate['wds']:7.1f}   ({rate['wds'] / rate['floor']:.2f} of floor)")
-    print(f"  Stream (crc32 checked) + crop       {rate['stream']:7.1f}   "
-          f"({rate['stream'] / rate['floor']:.2f} of floor) {verdict(rate['stream'] / rate['floor'], 0.9)}")
-    print(f"  Stream, crc32 not checked           {rate['unchecked']:7.1f}   checked ÷ unchecked "
-          f"{rate['stream'] / rate['unchecked']:.3f} {verdict(rate['stream'] / rate['unchecked'], 0.95)}")
+        for name, measure in measures.items():
+            if store is not None:
+                store.reset()
+            cpu = cpu_seconds()
+            n, seconds = measure()
+            rates[name].append(n / seconds)
+            cpu_rates[name].append(n / (cpu_seconds() - cpu))
+            if store is not None and name.startswith("s3"):
+                traffic[name].append({**store.stats(), "samples": n})
+
+    def rate(name):
+        return statistics.median(rates[name])
+
+    def ratio(a, b, of=rates):
+        return statistics.median(x / y for x, y in zip(of[a], of[b], strict=True))
+
+    print(f"\nlocal, one process, medians of {args.rounds} interleaved rounds (samples/s):")
+    print(f"  decode-only floor (JPEG + EXR)      {rate('floor'):7.1f}")
+    print(f"  plain webdataset + decode + crop    {rate('wds'):7.1f}   ({ratio('wds', 'floor'):.2f} of floor)")
+    print(f"  Stream (crc32 checked) + crop       {rate('stream'):7.1f}   ({ratio('stream', 'floor'):.2f} of floor) "
+          f"{verdict(ratio('stream', 'floor'), 0.9)}")
+    print(f"  Stream, crc32 not checked           {rate('unchecked'):7.1f}   checked ÷ unchecked "
+          f"{ratio('stream', 'unchecked'):.3f} {verdict(ratio('stream', 'unchecked'), 0.95)}")
     print(f"local, 2 DataLoader workers, batches of {BATCH} (samples/s):")
-    print(f"  plain webdataset                    {rate['wds2']:7.1f}")
-    print(f"  TorchStream                         {rate['torch2']:7.1f}   "
-          f"÷ webdataset {rate['torch2'] / rate['wds2']:.2f} {verdict(rate['torch2'] / rate['wds2'], 1.0)}")
+    print(f"  plain webdataset                    {rate('wds2'):7.1f}")
+    print(f"  TorchStream                         {rate('torch2'):7.1f}   ÷ webdataset {ratio('torch2', 'wds2'):.2f} "
+          f"{verdict(ratio('torch2', 'wds2'), 1.0)}")
+    if store is not None:
+        report_s3(run_dir, args, store, rates, traffic, ratio, memory)
+    print("\nthe same ratios per CPU-second (this process, its workers and their curl; not the store's): on a busy "
+          "machine a loader with more threads gets more of the cores, which wall-clock ratios then reward")
+    cpu_pairs = [("Stream ÷ decode floor", "stream", "floor"), ("crc32 checked ÷ unchecked", "stream", "unchecked"),
+                 ("TorchStream ÷ webdataset, 2 workers", "torch2", "wds2")]
+    if store is not None:
+        cpu_pairs += [("Stream S3 ÷ local", "s3 stream", "stream"), ("TorchStream S3 ÷ local", "s3 torch2", "torch2"),
+                      ("webdataset S3 ÷ local, 2 workers", "s3 wds2", "wds2")]
+    for label, a, b in cpu_pairs:
+        print(f"  {label:<38} {ratio(a, b, cpu_rates):.2f}")
     report_handles([small], "local", work)
+    if store is not None:
+        small_remote, _ = upload(store, small, f"{BUCKET}-small")
+        report_handles([small_remote], "S3", work, store.storage_options())
     print("\norder locality (this corpus; a shard holds few scenes):")
     print("  block            P(neighbours share a scene)   scenes per batch of 8   shards per 32 positions")
     for name, same, per_batch, live in locality(run_dir):
         print(f"  {name:<16} {same:27.3f} {per_batch:23.2f} {live:25.2f}")
-    return rate
 
 
-def report_s3(run_dir: str, small: str, args, work: str, store) -> None:
-    remote, presigned = upload(store, run_dir, BUCKET)
-    small_remote, _ = upload(store, small, f"{BUCKET}-small")
-    urls = [f"pipe:curl -s -f '{url}'" for url in presigned]
-    options = store.storage_options()
+def report_s3(run_dir: str, args, store, rates, traffic, ratio, memory: str) -> None:
     needed = int(Stream([run_dir], decode=False).catalogue.size.sum())
     store.reset()
-    Stream([remote], decode=False, storage_options=options)
+    Stream([f"s3://{BUCKET}/RUN"], decode=False, storage_options=store.storage_options())
     catalogue_requests = store.stats()["requests"]
-    local = report_local(run_dir, small, args, work)
-    results = {k: [] for k in ("stream", "wds", "torch2", "wds2")}
-    traffic = {k: [] for k in results}
-    STALLS.clear()
-    memory = os.path.join(work, "memory")
-    os.makedirs(memory)
-    for _ in range(args.rounds):
-        for name, measure in (
-                ("stream", lambda: stream_one([remote], cache_dir=tempfile.mkdtemp(dir=work), storage_options=options)),
-                ("wds", lambda: webdataset_one(urls)),
-                ("torch2", lambda: torch_stream_workers([remote], memory, cache_dir=tempfile.mkdtemp(dir=work),
-                                                        storage_options=options)),
-                ("wds2", lambda: webdataset_workers(urls))):
-            store.reset()
-            results[name].append(measure())
-            traffic[name].append(store.stats())
-    rate = {k: median_rate(v) for k, v in results.items()}
-    samples = {k: results[k][0][0] for k in results}
-    read = {k: statistics.median(t["bytes"] for t in traffic[k]) / needed for k in traffic}
-    per_sample = {k: statistics.median(t["requests"] for t in traffic[k]) / samples[k] for k in traffic}
-    print(f"\nS3 (moto on loopback, +{args.delay * 1000:.0f} ms per response), medians of {args.rounds}:")
+    print(f"\nS3 (moto on loopback, +{args.delay * 1000:.0f} ms per response), medians of {args.rounds} rounds:")
     print("  loader                          samples/s  ÷ own local   bytes read ÷ needed   requests/sample")
-    rows = (("Stream, one process", "stream", local["stream"]),
-            ("plain webdataset, one process", "wds", local["wds"]),
-            ("TorchStream, 2 workers", "torch2", local["torch2"]),
-            ("plain webdataset, 2 workers", "wds2", local["wds2"]))
-    for label, key, own in rows:
-        print(f"  {label:<31} {rate[key]:9.1f} {rate[key] / own:12.2f} {read[key]:21.3f} {per_sample[key]:17.3f}")
-    print(f"  Stream from S3 ÷ local, one process: {rate['stream'] / local['stream']:.2f} "
-          f"{verdict(rate['stream'] / local['stream'], 0.9)}")
-    print(f"  TorchStream from S3 ÷ local, 2 workers: {rate['torch2'] / local['torch2']:.2f} "
-          f"{verdict(rate['torch2'] / local['torch2'], 0.9)}")
+    rows = (("Stream, one process", "stream"), ("plain webdataset, one process", "wds"),
+            ("TorchStream, 2 workers", "torch2"), ("plain webdataset, 2 workers", "wds2"))
+    read = {}
+    for label, key in rows:
+        name = f"s3 {key}"
+        read[key] = statistics.median(t["bytes"] for t in traffic[name]) / needed
+        per_sample = statistics.median(t["requests"] / t["samples"] for t in traffic[name])
+        print(f"  {label:<31} {statistics.median(rates[name]):9.1f} {ratio(name, key):12.2f} {read[key]:21.3f} "
+              f"{per_sample:17.3f}")
+    print(f"  Stream from S3 ÷ local, one process: {ratio('s3 stream', 'stream'):.2f} "
+          f"{verdict(ratio('s3 stream', 'stream'), 0.9)}")
+    print(f"  TorchStream from S3 ÷ local, 2 workers: {ratio('s3 torch2', 'torch2'):.2f} "
+          f"{verdict(ratio('s3 torch2', 'torch2'), 0.9)}")
     print(f"  bytes read ÷ needed, Stream one process: {read['stream']:.3f} {verdict(read['stream'], 1.05, False)}; "
           f"2 workers: {read['torch2']:.3f} {verdict(read['torch2'], 1.05, False)}")
     print(f"  catalogue requests per run: {catalogue_requests} {verdict(catalogue_requests, 4, False)}")
@@ -362,7 +395,6 @@ def report_s3(run_dir: str, small: str, args, work: str, store) -> None:
         figures = json.load(open(os.path.join(memory, name)))
         print(f"  {name[:-5]} (S3, 2 workers): peak RSS {figures['peak_rss_mb']:.0f} MB, private at its end "
               f"{figures['private_mb']:.0f} MB")
-    report_handles([small_remote], "S3", work, options)
 
 
 def report_handles(runs: list[str], where: str, work: str, storage_options: dict | None = None) -> None:

@@ -255,8 +255,8 @@ def stream(runs, weights, by, count, seed, epoch, rank, world, as_json, check, s
 
     from sharding.stream import CatalogueError, Stream, StreamError, StreamOptions
 
-    if count is None:
-        count = None if check else 20
+    if count is None and not check:
+        count = 20
     try:
         shares = [float(w) for w in weights.split(",")] if weights else None
         st = Stream(list(runs), by=by, weights=shares, seed=seed, rank=rank, world=world, batch_size=1,

@@ -9,8 +9,8 @@ size): the collate stacks, it never pads.
 
 Each worker makes its own filesystems, prefetch threads and file handles (`sharding.shard_io`) after the
 DataLoader forks it, so ``s3://`` and ``gs://`` runs work with any number of workers. In a worker the collate
-writes each stacked tensor straight into shared memory, as torch's own ``default_collate`` does, so handing a
-batch to the main process copies nothing more.
+writes the whole batch straight into one block of shared memory (torch's own ``default_collate`` makes one per
+tensor), so handing it to the main process passes one segment and copies nothing more.
 """
 
 from __future__ import annotations
@@ -42,7 +42,8 @@ def _allocate(specs: dict[str, tuple[tuple[int, ...], torch.dtype]]) -> dict[str
 
 
 def collate(samples: list[dict], batch_index: int) -> dict:
-    """Stack a batch: rgb uint8 B×3×H×W, depth float32 B×H×W (NaN unknown, +inf sky), K B×3×3, masks, meta.
+    """Stack a batch: rgb uint8 B×3×H×W, depth float32 B×H×W (NaN unknown, +inf sky: the masks are the depth's
+    own codes, ``isfinite`` and ``isposinf``), K float64 B×3×3 in pixels, metric, position, and the keys.
 
     ``rgb`` is in ``torch.channels_last`` memory format (a B×3×H×W view of the images' own B×H×W×3 bytes: no
     transpose on the CPU; convolutions take it as it is, ``.contiguous()`` gives NCHW strides if needed). Every
@@ -52,15 +53,12 @@ def collate(samples: list[dict], batch_index: int) -> dict:
         raise ValueError(f"samples of different sizes {sorted(shapes)} in one batch: augment to a fixed size")
     n, (h, w) = len(samples), samples[0]["depth"].shape
     t = _allocate({"rgb": ((n, h, w, 3), torch.uint8), "depth": ((n, h, w), torch.float32),
-                   "valid_mask": ((n, h, w), torch.bool), "sky_mask": ((n, h, w), torch.bool),
                    "intrinsics": ((n, 3, 3), torch.float64), "metric": ((n,), torch.bool),
                    "position": ((n,), torch.int64)})
     arrays = {name: tensor.numpy() for name, tensor in t.items()}
     for i, s in enumerate(samples):
         arrays["rgb"][i], arrays["depth"][i], arrays["intrinsics"][i] = s["rgb"], s["depth"], s["intrinsics"]
         arrays["metric"][i], arrays["position"][i] = bool(s["metric"]), s["position"]
-    np.isfinite(arrays["depth"], out=arrays["valid_mask"])
-    np.equal(arrays["depth"], np.inf, out=arrays["sky_mask"])
     return {**t, "rgb": t["rgb"].permute(0, 3, 1, 2), "label_type": [s["label_type"] for s in samples],
             "key": [s["key"] for s in samples], "source": [s["source"] for s in samples], "batch_index": batch_index}
 
