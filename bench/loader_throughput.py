@@ -175,6 +175,26 @@ def webdataset_workers(urls: list[str], workers: int = 2) -> tuple[int, float]:
 STALLS: list[dict] = []  # per Stream epoch: how often and how long the decode loop waited for a fetch
 
 
+def crc32_seconds(run_dir: str) -> float:
+    """CPU seconds of zlib.crc32 over every sample's bytes, in memory (the least of 5 passes)."""
+    import zlib
+
+    catalogue = Stream([run_dir], decode=False).catalogue
+    blobs = []
+    for shard in range(catalogue.num_shards):
+        with open(os.path.join(run_dir, "shards", catalogue.shard_names[shard]), "rb") as f:
+            data = f.read()
+        rows = range(catalogue.shard_rows[shard], catalogue.shard_rows[shard + 1])
+        blobs += [data[catalogue.offset[r]: catalogue.offset[r] + catalogue.size[r]] for r in rows]
+    passes = []
+    for _ in range(5):
+        started = time.process_time()
+        for blob in blobs:
+            zlib.crc32(blob)
+        passes.append(time.process_time() - started)
+    return min(passes)
+
+
 def stream_one(runs: list[str], **options) -> tuple[int, float]:
     stream = Stream(runs, augment=AUGMENT, seed=0, **options)  # the catalogue is read once per job: not timed
     started = time.perf_counter()
@@ -340,6 +360,9 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
           f"{verdict(ratio('stream', 'floor'), 0.9)}")
     print(f"  Stream, crc32 not checked           {rate('unchecked'):7.1f}   checked ÷ unchecked "
           f"{ratio('stream', 'unchecked'):.3f} {verdict(ratio('stream', 'unchecked'), 0.95)}")
+    share = crc32_seconds(run_dir) * statistics.median(cpu_rates["stream"]) / len(Stream([run_dir]).catalogue)
+    print(f"  the check alone: zlib.crc32 of an epoch's sample bytes takes {share:.1%} of the Stream's CPU time per "
+          f"epoch, i.e. checked ÷ unchecked = {1 - share:.3f} {verdict(1 - share, 0.95)}")
     print(f"local, 2 DataLoader workers, batches of {BATCH} (samples/s):")
     print(f"  plain webdataset                    {rate('wds2'):7.1f}")
     print(f"  TorchStream                         {rate('torch2'):7.1f}   ÷ webdataset {ratio('torch2', 'wds2'):.2f} "
