@@ -14,7 +14,7 @@ workers; bytes read ÷ bytes needed per epoch (≤ 1.05); TorchStream ÷ plain w
 (≥ 1.0); catalogue requests per run (constant: ≤ 4); over ``--handle-shards`` (64) shards: open shard handles ≤
 ``max_open`` and the cache never above ``cache_bytes``. Also printed: requests per sample, webdataset's figures,
 peak RSS per DataLoader worker, and the order's locality (neighbouring samples from one scene, scenes per batch)
-for several ``block_shards`` against the full shuffle.
+for several ``block_bytes`` (in shards' worth) against the full shuffle.
 
 Mosaic Streaming and LitData are not run: ``pip install mosaicml-streaming`` would downgrade the shared
 environment's numpy (2.4 → 2.1), and LitData pulls torchvision, which this project does not install.
@@ -257,15 +257,16 @@ def verdict(value: float, target: float, at_least: bool = True) -> str:
 def locality(run_dir: str) -> list[tuple[str, float, float, float]]:
     """Per block size: P(neighbouring positions share a scene), scenes per batch of 8, shards per 32 positions."""
     rows = []
-    for block in (1, 2, 4, 8, 0):
-        stream = Stream([run_dir], decode=False, seed=0, block_shards=block)
+    mean_shard = int(np.mean(Stream([run_dir], decode=False).catalogue.shard_bytes))
+    for shards in (1, 2, 4, 8, 0):
+        stream = Stream([run_dir], decode=False, seed=0, block_bytes=shards * mean_shard)
         order = stream.rows_at(np.arange(len(stream.catalogue)))
         scenes = np.array([k.split("/")[1] for k in stream.catalogue.key.to_pylist()])[order]
-        shards = stream.catalogue.shard[order]
+        shard_of = stream.catalogue.shard[order]
         same = float(np.mean(scenes[1:] == scenes[:-1]))
         per_batch = float(np.mean([len(set(scenes[i:i + BATCH])) for i in range(0, len(scenes) - BATCH + 1, BATCH)]))
-        live = float(np.mean([len(set(shards[i:i + 32].tolist())) for i in range(0, len(shards) - 31, 32)]))
-        rows.append(("full shuffle" if block == 0 else f"{block} shard(s)", same, per_batch, live))
+        live = float(np.mean([len(set(shard_of[i:i + 32].tolist())) for i in range(0, len(shard_of) - 31, 32)]))
+        rows.append(("full shuffle" if shards == 0 else f"{shards} shard(s)", same, per_batch, live))
     return rows
 
 
@@ -382,7 +383,7 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
     if store is not None:
         small_remote, _ = upload(store, small, f"{BUCKET}-small")
         report_handles([small_remote], "S3", work, store.storage_options())
-    print("\norder locality (this corpus; a shard holds few scenes):")
+    print("\norder locality (this corpus; a shard holds few scenes), stream.block_bytes in shards' worth:")
     print("  block            P(neighbours share a scene)   scenes per batch of 8   shards per 32 positions")
     for name, same, per_batch, live in locality(run_dir):
         print(f"  {name:<16} {same:27.3f} {per_batch:23.2f} {live:25.2f}")
@@ -425,8 +426,8 @@ def report_handles(runs: list[str], where: str, work: str, storage_options: dict
     cache_dir = tempfile.mkdtemp(dir=work)
     probe = Stream(runs, decode=False, storage_options=storage_options)
     limit = int(8 * probe.catalogue.shard_bytes.max())
-    stream = Stream(runs, seed=0, max_open=4, block_shards=2, cache_dir=cache_dir, cache_bytes=limit,
-                    storage_options=storage_options)
+    stream = Stream(runs, seed=0, max_open=4, block_bytes=int(2 * probe.catalogue.shard_bytes.mean()),
+                    cache_dir=cache_dir, cache_bytes=limit, storage_options=storage_options)
     cache = ShardCache(cache_dir, limit)
     peak_handles = peak_cache = 0
     for _ in stream:

@@ -245,7 +245,7 @@ def focal(runs, benchmarks, benchmark_dirs, benchmark_view, target, mix, clip, e
 @click.option("--check", is_flag=True, help="Decode and verify (crc32) every sample streamed; print only the "
               "damaged ones, by key and shard; exit 1 if there are any.")
 @click.option("--set", "sets", multiple=True, metavar="stream.KEY=VALUE", help="A stream option: stream."
-              "block_shards, max_open, prefetch, cache_dir, cache_bytes, verify (repeatable).")
+              "block_bytes, max_open, prefetch, cache_dir, cache_bytes, verify (repeatable).")
 def stream(runs, weights, by, count, seed, epoch, rank, world, as_json, check, sets) -> None:
     """Print the samples training would see, in order, and the realised vs target proportions; a sample whose
     bytes are missing (deleted or truncated shard) is named as damaged instead, and the exit code is 1."""

@@ -12,14 +12,16 @@ tests; ≤ 2 in practice). A group smaller than its share repeats, reshuffled ea
 
 **Order: shard-local.** Draw j of group g is sample ``j mod n_g`` of the group's cycle ``j div n_g``. A cycle
 takes a seeded permutation of all shards (seeded by (seed, epoch, cycle), so shared by the groups), keeps the
-group's shards in that order, cuts them into shuffle blocks of ``block_shards`` shards, and visits the blocks one
-after another, the group's samples within a block in a seeded random order (Mosaic's ``py1b``/``py1e`` and
-LitData's chunk-wise shuffles are the same idea). With natural shares every group moves through the permuted
-shard list at the same pace, so the whole stream reads from about ``block_shards`` shards per group at a time:
-whole-shard fetches, each shard read once per epoch. *Trade-off*: a stretch of the stream mixes the samples of
-``block_shards`` shards (of each group) rather than of all of them, so what is correlated within a shard (a
-scene, a log) stays correlated within a block; larger blocks mix more but keep more shards live (each one cached
-whole and held among ``max_open``). ``block_shards=0`` is the full shuffle: one block of all shards.
+group's shards in that order, cuts them into shuffle blocks of about ``block_bytes`` of shards (a block starts
+each time the shards before it reach another multiple of ``block_bytes``; a larger shard is a block alone), and
+visits the blocks one after another, the group's samples within a block in a seeded random order (Mosaic's
+``py1b``/``py1e`` and LitData's chunk-wise shuffles are the same idea). With natural shares every group moves
+through the permuted shard list at the same pace, so the whole stream reads from about one block of shards at a
+time: whole-shard fetches, each shard read once per epoch. *Trade-off*: a stretch of the stream mixes the samples
+of one block's shards rather than of all of them, so what is correlated within a shard (a scene, a log) stays
+correlated within a block; larger blocks mix more but need more cache (this block and the next one, whole) and
+more open shards (``max_open``). The default, 4 GiB, is 8 shards of the default 512 MB; a corpus that fits in one
+block (any small one) is fully shuffled, and ``block_bytes=0`` is the full shuffle always.
 ``bench/loader_throughput.py`` measures both (neighbouring samples from one scene, per block size).
 
 **Ranks and workers.** Positions are cut into global batches of ``world × batch_size``; rank r takes its slice of
@@ -31,7 +33,9 @@ batch): resuming recomputes nothing but a bisection.
 **Reading** (`sharding.shard_io`, made in each process after a fork): local shards in place; remote shards whole,
 prefetched in the order this worker will need them into a shared, byte-limited cache (``cache_dir``,
 ``cache_bytes``), through at most ``max_open`` open shards per worker. Memory per worker does not grow with the
-corpus beyond the catalogue, which forked workers share.
+corpus beyond the catalogue, which forked workers share. Each node's cache fetches the shards its ranks read; as
+every rank reads its slice of every batch, a job on N nodes fetches the epoch's bytes N times in all (a
+shard-to-node split, as Mosaic's canonical nodes do, would fetch them once; not done here).
 
 **Checking and decoding.** Each sample's bytes are checked against the manifest's ``crc32`` (runs made before it
 existed have none and are read unchecked), then decoded through `sharding.format` only. A damaged sample (flipped
@@ -70,10 +74,11 @@ class StreamError(ValueError):
 
 @dataclass(frozen=True)
 class StreamOptions:
-    """How a stream reads: the ``stream.*`` keys. Only ``block_shards`` changes the order.
+    """How a stream reads: the ``stream.*`` keys. Only ``block_bytes`` changes the order.
 
-    - ``block_shards``: shards per shuffle block (0 = full shuffle); see the module docstring.
-    - ``max_open``: shards open at once per process (held cached copies and fetches in flight included).
+    - ``block_bytes``: shard bytes per shuffle block (0 = full shuffle); see the module docstring.
+    - ``max_open``: shards open at once per process (held cached copies and fetches in flight included); to
+      fetch the next block while reading this one it must hold two blocks' shards.
     - ``prefetch``: concurrent whole-shard downloads per process (object storage only).
     - ``cache_dir``: where remote shards are cached; processes naming one directory share it. Default
       ``$CURATE_STREAM_CACHE``, else ``<tmp>/curate-stream-cache-<uid>``.
@@ -81,15 +86,15 @@ class StreamOptions:
     - ``verify``: check each sample's crc32 before decoding.
     """
 
-    block_shards: int = 4
-    max_open: int = 16
+    block_bytes: int = 4 << 30
+    max_open: int = 32
     prefetch: int = 4
     cache_dir: str = ""
     cache_bytes: int = 16 << 30
     verify: bool = True
 
     def __post_init__(self) -> None:
-        least = {"block_shards": 0, "max_open": 1, "prefetch": 1, "cache_bytes": 1}
+        least = {"block_bytes": 0, "max_open": 1, "prefetch": 1, "cache_bytes": 1}
         for name, low in least.items():
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
@@ -213,10 +218,11 @@ class _Group:
 
 class ShardLocalOrder:
     """Which catalogue row each group's draw j is (see "Order" in the module docstring); memory O(shards) per
-    cycle and O(block) per shuffle block, whatever the corpus size (``block_shards=0``: O(group) per cycle)."""
+    cycle and O(block) per shuffle block, whatever the corpus size (``block_bytes=0``: O(group) per cycle)."""
 
-    def __init__(self, groups: list[_Group], num_shards: int, block_shards: int, seed: int, epoch: int) -> None:
-        self.groups, self.num_shards, self.block_shards = groups, num_shards, block_shards
+    def __init__(self, groups: list[_Group], shard_bytes: np.ndarray, block_bytes: int, seed: int,
+                 epoch: int) -> None:
+        self.groups, self.shard_bytes, self.block_bytes = groups, shard_bytes, block_bytes
         self.seed, self.epoch = seed, epoch
         self._ranks = _LRU(4)
         self._cycles = _LRU(4 * len(groups) + 8)
@@ -234,32 +240,40 @@ class ShardLocalOrder:
 
     def _shard_rank(self, cycle: int) -> np.ndarray:
         def make():
-            order = np.random.default_rng([self.seed, self.epoch, cycle, 11]).permutation(self.num_shards)
-            rank = np.empty(self.num_shards, np.int64)
-            rank[order] = np.arange(self.num_shards)
+            count = len(self.shard_bytes)
+            order = np.random.default_rng([self.seed, self.epoch, cycle, 11]).permutation(count)
+            rank = np.empty(count, np.int64)
+            rank[order] = np.arange(count)
             return rank
 
         return self._ranks.get_or_make(cycle, make)
 
-    def _cycle(self, group: int, cycle: int) -> tuple[np.ndarray, np.ndarray]:
-        """(the group's shard runs in this cycle's order, their cumulative sample counts from 0)."""
+    def _cycle(self, group: int, cycle: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(the group's shard runs in this cycle's order, their cumulative sample counts from 0, the first run of
+        each block, then the number of runs)."""
         def make():
             g = self.groups[group]
             order = np.argsort(self._shard_rank(cycle)[g.shards], kind="stable")
-            return order, np.concatenate([[0], np.cumsum(g.counts[order])])
+            cumulative = np.concatenate([[0], np.cumsum(g.counts[order])])
+            if self.block_bytes:
+                before = np.concatenate([[0], np.cumsum(self.shard_bytes[g.shards[order]])[:-1]])
+                block = before // self.block_bytes
+                firsts = np.flatnonzero(np.diff(block, prepend=-1))
+            else:
+                firsts = np.zeros(min(1, len(order)), np.int64)
+            return order, cumulative, np.append(firsts, len(order))
 
         return self._cycles.get_or_make((group, cycle), make)
 
     def _rows_in_cycle(self, group: int, cycle: int, within: np.ndarray) -> np.ndarray:
         g = self.groups[group]
-        order, cumulative = self._cycle(group, cycle)
-        per_block = self.block_shards or len(order)
-        block_of = (np.searchsorted(cumulative, within, side="right") - 1) // per_block
+        order, cumulative, firsts = self._cycle(group, cycle)
+        run = np.searchsorted(cumulative, within, side="right") - 1
+        block_of = np.searchsorted(firsts, run, side="right") - 1
         index = np.empty(len(within), np.int64)
         for block in np.unique(block_of):
             chosen = block_of == block
-            lo = cumulative[block * per_block]
-            hi = cumulative[min((block + 1) * per_block, len(order))]
+            lo, hi = cumulative[firsts[block]], cumulative[firsts[block + 1]]
             perm = self._blocks.get_or_make((group, cycle, int(block)), lambda b=int(block), n=int(hi - lo):
                                             np.random.default_rng([self.seed, self.epoch, group, cycle, b, 5])
                                             .permutation(n))
@@ -316,7 +330,7 @@ class _Lookahead:
 class Stream:
     """Decoded samples of one or several runs for one rank, batch by batch (no torch needed).
 
-    ``block_shards``, ``max_open``, ``prefetch``, ``cache_dir``, ``cache_bytes`` and ``verify`` are the
+    ``block_bytes``, ``max_open``, ``prefetch``, ``cache_dir``, ``cache_bytes`` and ``verify`` are the
     `StreamOptions` (``options=`` takes them whole); ``storage_options`` go to fsspec (e.g. an S3 endpoint)."""
 
     def __init__(self, runs: list[str], *, by: str = "run", weights: list[float] | dict | None = None,
@@ -393,9 +407,15 @@ class Stream:
 
     def order(self) -> ShardLocalOrder:
         if self._order is None or self._order.epoch != self.epoch:
-            self._order = ShardLocalOrder(self._group_shards, self.catalogue.num_shards, self.options.block_shards,
+            self._order = ShardLocalOrder(self._group_shards, self._shard_bytes(), self.options.block_bytes,
                                           self.seed, self.epoch)
         return self._order
+
+    def _shard_bytes(self) -> np.ndarray:
+        """Each shard's size from the run's index, or the sum of its samples' where the index has none."""
+        cat = self.catalogue
+        sizes = np.bincount(cat.shard, weights=cat.size, minlength=cat.num_shards).astype(np.int64)
+        return np.where(cat.shard_bytes >= 0, cat.shard_bytes, sizes)
 
     def rows_at(self, positions: np.ndarray, schedule: Schedule | None = None) -> np.ndarray:
         """Catalogue rows at consecutive global positions."""
@@ -439,11 +459,11 @@ class Stream:
 
     def state_dict(self) -> dict:
         return {"epoch": self.epoch, "next_batch": self.next_batch, "seed": self.seed, "by": self.by,
-                "block_shards": self.options.block_shards, "groups": self.group_names,
+                "block_bytes": self.options.block_bytes, "groups": self.group_names,
                 "shares": self.shares.tolist()}
 
     def load_state_dict(self, state: dict) -> None:
-        mine = {"seed": self.seed, "by": self.by, "block_shards": self.options.block_shards}
+        mine = {"seed": self.seed, "by": self.by, "block_bytes": self.options.block_bytes}
         for name, value in mine.items():
             if name in state and state[name] != value:
                 raise StreamError(f"state was saved with {name}={state[name]!r}, this stream has {value!r}")

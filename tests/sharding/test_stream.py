@@ -167,7 +167,7 @@ def test_bad_arguments_name_what_is_allowed(two_runs):
         Stream([two_runs[0]], weights=[0.5, 0.5])
     with pytest.raises(StreamError, match=r"stream.max_open=0: an integer ≥ 1"):
         Stream([two_runs[0]], max_open=0)
-    with pytest.raises(StreamError, match="allowed keys: stream.block_shards, stream.max_open"):
+    with pytest.raises(StreamError, match="allowed keys: stream.block_bytes, stream.max_open"):
         StreamOptions.from_sets(["stream.cache_size=1"])
     assert StreamOptions.from_sets(["stream.cache_bytes=16e9", "stream.verify=false"]) == StreamOptions(
         cache_bytes=16_000_000_000, verify=False)
@@ -215,40 +215,51 @@ def order_of(stream):
     return stream.rows_at(np.arange(len(stream.catalogue)))
 
 
-@pytest.mark.parametrize("block_shards", [1, 2, 3])
-def test_an_epoch_is_every_sample_once_in_blocks_of_block_shards_shards(many_shards, block_shards):
-    stream = Stream([many_shards], decode=False, seed=1, block_shards=block_shards)
+def shard_bytes(run):
+    folder = os.path.join(run, "shards")
+    return {name: os.path.getsize(os.path.join(folder, name)) for name in os.listdir(folder)}
+
+
+@pytest.mark.parametrize("shards_per_block", [1, 2, 3])
+def test_an_epoch_is_every_sample_once_in_blocks_of_block_bytes(many_shards, shards_per_block):
+    sizes = shard_bytes(many_shards)
+    block_bytes = shards_per_block * max(sizes.values())
+    stream = Stream([many_shards], decode=False, seed=1, block_bytes=block_bytes)
     rows = order_of(stream)
     assert sorted(rows.tolist()) == list(range(18))  # a permutation of the catalogue
-    shard_of, sizes = stream.catalogue.shard, np.bincount(stream.catalogue.shard)
-    open_shards, seen = set(), {}
-    for row in rows:  # the epoch is a sequence of blocks, each all the samples of ≤ block_shards shards
+    cat = stream.catalogue
+    shard_of, counts = cat.shard, np.bincount(cat.shard)
+    open_shards, seen, blocks = set(), {}, 0
+    for row in rows:  # the epoch is a sequence of blocks, each all the samples of shards that fit block_bytes
         shard = int(shard_of[row])
         open_shards.add(shard)
         seen[shard] = seen.get(shard, 0) + 1
-        assert len(open_shards) <= block_shards
-        if all(seen[s] == sizes[s] for s in open_shards):
+        held = sorted(sizes[cat.shard_names[s]] for s in open_shards)
+        assert sum(held[:-1]) < block_bytes  # a block starts when the shards before it reach block_bytes
+        if all(seen[s] == counts[s] for s in open_shards):
             open_shards.clear()
-    other_epoch = Stream([many_shards], decode=False, seed=1, block_shards=block_shards)
+            blocks += 1
+    assert blocks >= 9 // (shards_per_block + 1)
+    other_epoch = Stream([many_shards], decode=False, seed=1, block_bytes=block_bytes)
     other_epoch.set_epoch(1)
     assert order_of(other_epoch).tolist() != rows.tolist()
-    assert order_of(Stream([many_shards], decode=False, seed=2, block_shards=block_shards)).tolist() != rows.tolist()
+    assert order_of(Stream([many_shards], decode=False, seed=2, block_bytes=block_bytes)).tolist() != rows.tolist()
 
 
-def test_block_shards_zero_is_the_full_shuffle_and_a_state_remembers_the_block_size(many_shards):
-    full = Stream([many_shards], decode=False, seed=1, block_shards=0)
+def test_a_corpus_within_one_block_is_fully_shuffled_and_a_state_remembers_the_block_size(many_shards):
+    full = Stream([many_shards], decode=False, seed=1)  # 18 small samples: far less than the default block
     rows = order_of(full)
     assert sorted(rows.tolist()) == list(range(18))
-    runs_of_one_shard = np.count_nonzero(np.diff(full.catalogue.shard[rows]) != 0)
-    assert runs_of_one_shard >= 10  # jumps between shards nearly every sample (blocks of 1 would jump ≤ 8 times)
-    local = Stream([many_shards], decode=False, seed=1, block_shards=1)
-    assert np.count_nonzero(np.diff(local.catalogue.shard[order_of(local)]) != 0) == 8
-    with pytest.raises(StreamError, match="block_shards=0"):
-        local.load_state_dict(full.state_dict())
+    assert np.count_nonzero(np.diff(full.catalogue.shard[rows]) != 0) >= 10  # jumps between shards nearly always
+    assert order_of(Stream([many_shards], decode=False, seed=1, block_bytes=0)).tolist() == rows.tolist()
+    one_each = Stream([many_shards], decode=False, seed=1, block_bytes=1)  # every shard a block
+    assert np.count_nonzero(np.diff(one_each.catalogue.shard[order_of(one_each)]) != 0) == 8
+    with pytest.raises(StreamError, match="block_bytes=4294967296"):
+        one_each.load_state_dict(full.state_dict())
 
 
 def test_weighted_mixing_stays_exact_with_shard_local_order(two_runs):
-    stream = Stream(list(two_runs), by="run", weights=[0.3, 0.7], decode=False, epoch_size=600, block_shards=1)
+    stream = Stream(list(two_runs), by="run", weights=[0.3, 0.7], decode=False, epoch_size=600, block_bytes=1)
     groups = stream.catalogue.run[order_of_positions(stream, 600)]
     prefix = np.concatenate([[0], np.cumsum(groups == 1)])
     for n in (5, 40, 300):
@@ -272,7 +283,7 @@ def shard_descriptors(folder):
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="counts descriptors through /proc")
 def test_open_shards_never_exceed_max_open(many_shards):
-    stream = Stream([many_shards], seed=0, max_open=2, block_shards=3)
+    stream = Stream([many_shards], seed=0, max_open=2, block_bytes=3 * max(shard_bytes(many_shards).values()))
     folder = os.path.join(many_shards, "shards")
     peak = 0
     for _ in stream:
@@ -319,9 +330,10 @@ def s3_options(env):
 def test_a_run_on_s3_streams_like_the_local_one_fetching_each_shard_once(s3, many_shards, tmp_path):
     env, fs = s3
     fs.put(many_shards + "/", "curate-test/RUN/", recursive=True)
-    local = [(s["key"], s["depth"].tobytes()) for s in Stream([many_shards], seed=3, block_shards=2)]
+    block = 2 * max(shard_bytes(many_shards).values())
+    local = [(s["key"], s["depth"].tobytes()) for s in Stream([many_shards], seed=3, block_bytes=block)]
     def remote(cache, cache_bytes, **kw):
-        return Stream(["s3://curate-test/RUN"], seed=3, block_shards=2, cache_dir=str(tmp_path / cache),
+        return Stream(["s3://curate-test/RUN"], seed=3, block_bytes=block, cache_dir=str(tmp_path / cache),
                       cache_bytes=cache_bytes, storage_options=s3_options(env), **kw)
 
     stream = remote("cache", 1 << 20)
