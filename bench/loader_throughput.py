@@ -265,7 +265,8 @@ def locality(run_dir: str) -> list[tuple[str, float, float, float]]:
         shard_of = stream.catalogue.shard[order]
         same = float(np.mean(scenes[1:] == scenes[:-1]))
         per_batch = float(np.mean([len(set(scenes[i:i + BATCH])) for i in range(0, len(scenes) - BATCH + 1, BATCH)]))
-        live = float(np.mean([len(set(shard_of[i:i + 32].tolist())) for i in range(0, len(shard_of) - 31, 32)]))
+        windows = [len(set(shard_of[i:i + 32].tolist())) for i in range(0, len(shard_of) - 31, 32)]
+        live = float(np.mean(windows)) if windows else float("nan")
         rows.append(("full shuffle" if shards == 0 else f"{shards} shard(s)", same, per_batch, live))
     return rows
 
@@ -281,6 +282,8 @@ def main() -> None:
     parser.add_argument("--shards", type=int, default=16)
     parser.add_argument("--handle-shards", type=int, default=64, help="Shards of the handle and cache check.")
     parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--block-shards", type=int, default=4, help="The Stream's shuffle block, in shards' worth of "
+                        "bytes of this corpus.")
     parser.add_argument("--delay", type=float, default=0.020, help="Seconds the proxy adds before each response.")
     parser.add_argument("--corpus", default=None, help="Keep the two corpora in this folder and reuse them on the "
                         "next run (default: a temporary folder, removed).")
@@ -305,26 +308,27 @@ def main() -> None:
         shutil.rmtree(work, ignore_errors=True)
 
 
-def loaders(run_dir: str, work: str, store, memory: str) -> dict:
+def loaders(run_dir: str, work: str, store, memory: str, block_bytes: int) -> dict:
     """Name → a function that streams the corpus once and returns (samples, seconds)."""
     local_urls = [f"{run_dir}/shards/{n}" for n in shard_names(run_dir)]
     measures = {
         "floor": lambda: decode_floor(run_dir),
         "wds": lambda: webdataset_one(local_urls),
-        "stream": lambda: stream_one([run_dir]),
-        "unchecked": lambda: stream_one([run_dir], verify=False),
+        "stream": lambda: stream_one([run_dir], block_bytes=block_bytes),
+        "unchecked": lambda: stream_one([run_dir], verify=False, block_bytes=block_bytes),
         "wds2": lambda: webdataset_workers(local_urls),
-        "torch2": lambda: torch_stream_workers([run_dir]),
+        "torch2": lambda: torch_stream_workers([run_dir], block_bytes=block_bytes),
     }
     if store is not None:
         remote, presigned = upload(store, run_dir, BUCKET)
         urls = [f"pipe:curl -s -f '{url}'" for url in presigned]
         options = store.storage_options()
         measures.update({
-            "s3 stream": lambda: stream_one([remote], cache_dir=tempfile.mkdtemp(dir=work), storage_options=options),
+            "s3 stream": lambda: stream_one([remote], cache_dir=tempfile.mkdtemp(dir=work), storage_options=options,
+                                            block_bytes=block_bytes),
             "s3 wds": lambda: webdataset_one(urls),
             "s3 torch2": lambda: torch_stream_workers([remote], memory, cache_dir=tempfile.mkdtemp(dir=work),
-                                                      storage_options=options),
+                                                      storage_options=options, block_bytes=block_bytes),
             "s3 wds2": lambda: webdataset_workers(urls)})
     return measures
 
@@ -333,7 +337,10 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
     """Every loader once per round, interleaved; each ratio is the median over rounds of that round's ratio."""
     memory = os.path.join(work, "memory")
     os.makedirs(memory)
-    measures = loaders(run_dir, work, store, memory)
+    block_bytes = int(args.block_shards * Stream([run_dir], decode=False).catalogue.shard_bytes.mean())
+    print(f"Stream order: shuffle blocks of {args.block_shards} shards' worth (stream.block_bytes={block_bytes}; "
+          "the default 4 GiB is 8 shards of 512 MB)")
+    measures = loaders(run_dir, work, store, memory, block_bytes)
     rates = {name: [] for name in measures}
     cpu_rates = {name: [] for name in measures}
     traffic = {name: [] for name in measures}
