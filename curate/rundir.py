@@ -11,6 +11,7 @@ from collections import Counter, defaultdict
 
 from curate.stats import reason_code
 from manifests.read import read_manifests
+from sharding.catalogue import write_catalogue
 from sharding.index import build_index
 
 
@@ -68,6 +69,7 @@ def finalize(run_dir: str) -> dict:
     index["num_kept"] = sum(r["num_kept"] for r in records)
     index["manifests"] = names
     index["thumbs"] = sorted((t for m in markers for t in m.get("thumbs", [])), key=lambda r: r["name"])
+    write_catalogue(run_dir, markers)  # the stream's one-file catalogue of the kept samples
     store.write_json("index.json", index)
     duplicates = duplicate_keys(run_dir, names)
     if duplicates:

@@ -24,7 +24,7 @@ STALE_LOCK_SECONDS = 120.0  # object storage: a lock not refreshed for this long
 HEARTBEAT_SECONDS = 20.0
 # What a run directory holds, by folder: the names curate itself gives its files (`--force` deletes only these).
 OWN_FILES = {
-    "": re.compile(r"(config|plan|index|stats|filters)\.json(\.tmp)?|weights\.parquet"),
+    "": re.compile(r"(config|plan|index|stats|filters)\.json(\.tmp)?|(weights|catalogue)\.parquet(\.tmp)?"),
     "shards": re.compile(r"[A-Za-z0-9_.-]+-\d{5}-\d{4}\.tar(\.tmp)?"),
     "thumbs": re.compile(r"[A-Za-z0-9_.-]+-\d{5}-\d{4}\.tar(\.tmp)?"),
     "manifests": re.compile(r"[A-Za-z0-9_.-]+-\d{5}\.parquet(\.tmp)?"),
