@@ -35,6 +35,7 @@ import numpy as np
 import torch
 from PIL import Image
 
+from curate.codecs import CodecError, decode_depth_moge
 from train.align import align_depth_affine
 from train.ops import gather_pixels, masked_nearest_pick
 
@@ -61,17 +62,13 @@ class BenchmarkError(ValueError):
 
 
 def read_depth_png(path: str) -> np.ndarray:
-    """MoGe's ``read_depth``: float32 H×W, NaN where the code is 0, +inf where it is 65535."""
-    image = Image.open(path)
-    if "near" not in image.info or "far" not in image.info:
-        raise BenchmarkError(f"{path}: no 'near'/'far' PNG text fields (MoGe's depth.png encoding)")
-    near, far = float(image.info["near"]), float(image.info["far"])
-    code = np.array(image)
-    t = (code.astype(np.float32) - 1) / 65533
-    depth = (near ** (1 - t) * far**t).astype(np.float32)
-    depth[code == 0] = np.nan
-    depth[code == 65535] = np.inf
-    return depth
+    """MoGe's ``read_depth``: float32 H×W, NaN where the code is 0, +inf where it is 65535 (`curate.codecs`)."""
+    with open(path, "rb") as f:
+        data = f.read()
+    try:
+        return decode_depth_moge(data)
+    except CodecError as exc:
+        raise BenchmarkError(f"{path}: {exc}") from None
 
 
 def read_instance(folder: str) -> dict:
