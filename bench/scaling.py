@@ -15,7 +15,7 @@
    run on one tiny frame, measured just before the real run). Targets: flat in samples per task (within 10 %),
    and ≤ 3× the raw arrays of one frame (RGB uint8 + depth float32 = 22.2 MB, so 66.7 MB).
 
-    python bench/scaling.py [--scenes 8] [--skip-ray] [--skip-memory] [--dispatch]
+    python bench/scaling.py [--scenes 8] [--rounds 3] [--skip-ray] [--skip-memory] [--dispatch]
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -49,24 +50,32 @@ def curate_run(out: str, workers: int, scenes: int, *extra: str) -> float:
     return time.perf_counter() - started
 
 
-def marginal(directory: str, name: str, workers: int, scenes: int, *extra: str) -> tuple[float, float]:
-    """(seconds per extra scene, fixed start seconds) from runs of ``scenes`` and ``2 × scenes`` scenes."""
-    small = curate_run(f"{directory}/{name}-1", workers, scenes, *extra)
-    large = curate_run(f"{directory}/{name}-2", workers, 2 * scenes, *extra)
-    per_scene = (large - small) / scenes
-    return per_scene, small - scenes * per_scene
+ROUNDS = 3
+
+
+def marginal(directory: str, name: str, workers: int, scenes: int, *extra: str, rounds: int = ROUNDS
+             ) -> tuple[float, float]:
+    """(seconds per extra scene, fixed start seconds) from runs of ``scenes`` and ``2 × scenes`` scenes: the
+    medians of ``rounds`` pairs (one pair of runs is at the mercy of a single stall)."""
+    pairs = []
+    for r in range(rounds):
+        small = curate_run(f"{directory}/{name}-{r}-1", workers, scenes, *extra)
+        large = curate_run(f"{directory}/{name}-{r}-2", workers, 2 * scenes, *extra)
+        pairs.append(((large - small) / scenes, small))
+    per_scene = statistics.median(p[0] for p in pairs)
+    return per_scene, statistics.median(p[1] for p in pairs) - scenes * per_scene
 
 
 def verdict(ok: bool) -> str:
     return "PASS" if ok else "FAIL"
 
 
-def workers_and_ray(directory: str, scenes: int, with_ray: bool) -> tuple[bool, float]:
+def workers_and_ray(directory: str, scenes: int, with_ray: bool, rounds: int = ROUNDS) -> tuple[bool, float]:
     """Print the local and Ray figures; (targets met, seconds of a default task on one worker)."""
     from curate.config import BASE_DEFAULTS
 
     counts = (1, 2, 4)
-    local = {w: marginal(directory, f"local{w}", w, scenes) for w in counts}
+    local = {w: marginal(directory, f"local{w}", w, scenes, rounds=rounds) for w in counts}
     print(f"curate run --source synthetic, {scenes} and {2 * scenes} scenes of {FRAMES} frames, one scene per task")
     one = local[1][0]
     for w in counts:
@@ -83,7 +92,7 @@ def workers_and_ray(directory: str, scenes: int, with_ray: bool) -> tuple[bool, 
     print(f"a unit (scene) takes {per_task:.2f} s on one worker; the default task is run.units_per_task = {units} "
           f"units = {units * per_task:.2f} s")
     for w in counts:
-        per_scene, fixed = marginal(directory, f"ray{w}", w, scenes, "--executor", "ray")
+        per_scene, fixed = marginal(directory, f"ray{w}", w, scenes, "--executor", "ray", rounds=rounds)
         overhead = w * (per_scene - local[w][0])  # each task's extra wall time on its worker
         share = max(overhead, 0.0) / (units * per_task + max(overhead, 0.0))
         ok = share < 0.05
@@ -197,6 +206,7 @@ def memory(directory: str) -> bool:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=8)
+    parser.add_argument("--rounds", type=int, default=ROUNDS, help="pairs of runs per figure (their median)")
     parser.add_argument("--skip-ray", action="store_true")
     parser.add_argument("--skip-memory", action="store_true")
     parser.add_argument("--dispatch", action="store_true", help="only Ray's dispatch overhead with sleeping tasks")
@@ -205,7 +215,7 @@ def main() -> None:
         dispatch(None)
         return
     with tempfile.TemporaryDirectory() as directory:
-        passed, default_task = workers_and_ray(directory, args.scenes, not args.skip_ray)
+        passed, default_task = workers_and_ray(directory, args.scenes, not args.skip_ray, args.rounds)
         if not args.skip_ray:
             dispatch(default_task)
         if not args.skip_memory:
