@@ -96,3 +96,24 @@ def test_npy_with_objects_is_refused_not_unpickled(tmp_path):
         codecs.load_npy(str(path))
     np.save(tmp_path / "ok.npy", np.ones(3))
     assert codecs.load_npy(str(tmp_path / "ok.npy")).sum() == 3
+
+
+def test_half_conversion_gives_numpys_bits_for_every_number_and_reads_back_every_half_exactly():
+    """`to_half` (OpenCV) must store what ``astype(np.float16)`` stored before it, bit for bit: random float32 over
+    the whole half range and beyond (subnormals, overflow to ±inf, rounding ties), ±0, ±inf; NaN stays NaN."""
+    rng = np.random.default_rng(7)
+    values = (rng.standard_normal(1 << 20) * 10.0 ** rng.integers(-9, 6, 1 << 20)).astype(np.float32)
+    halves = np.arange(0x7C00, dtype=np.uint16).view(np.float16).astype(np.float64)  # every finite half ≥ 0
+    midpoints = ((halves[:-1] + halves[1:]) / 2).astype(np.float32)  # exact: the ties, rounded to even
+    ties = np.concatenate([midpoints, np.nextafter(midpoints, np.float32(0)), np.nextafter(midpoints, np.inf)])
+    ties = np.concatenate([ties, -ties])
+    specials = np.array([0.0, -0.0, np.inf, -np.inf, 65504, 65519.99, 65520, -65520, 2.0 ** -24, 2.0 ** -25,
+                         2.0 ** -25 * 1.0001, 6.1e-5], np.float32)
+    numbers = np.concatenate([values, ties, specials]).astype(np.float32).reshape(1, -1)
+    with np.errstate(over="ignore"):
+        assert np.array_equal(codecs.to_half(numbers).view(np.uint16), numbers.astype(np.float16).view(np.uint16))
+    assert np.isnan(codecs.to_half(np.full((2, 3), np.nan, np.float32))).all()
+    every_half = np.arange(1 << 16, dtype=np.uint16).view(np.float16).reshape(256, 256)
+    back = codecs.from_half(every_half)
+    assert back.dtype == np.float32
+    assert np.array_equal(back, every_half.astype(np.float32), equal_nan=True)
