@@ -113,7 +113,7 @@ def from_half(values: np.ndarray) -> np.ndarray:
 
 
 def _check_half_range(depth: np.ndarray) -> None:
-    """`CodecError` if a finite value's magnitude exceeds `HALF_MAX` (three compare passes, no temporaries)."""
+    """`CodecError` if a finite value's magnitude exceeds `HALF_MAX` (three compare passes)."""
     outside = np.count_nonzero(depth > HALF_MAX) + np.count_nonzero(depth < -HALF_MAX)
     if outside and outside > np.count_nonzero(np.isinf(depth)):
         finite = np.isfinite(depth)
