@@ -28,6 +28,11 @@ def modules():
             yield ".".join(path.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__"), path
 
 
+def _is_leaf(imported: str) -> bool:
+    """A leaf module or a name from one (`from curate.codecs import X` gives `curate.codecs.X`)."""
+    return any(imported == leaf or imported.startswith(leaf + ".") for leaf in LEAVES)
+
+
 def allowed(module: str, imported: str) -> bool:
     top = module.split(".")[0]
     target_top = imported.split(".")[0]
@@ -36,9 +41,9 @@ def allowed(module: str, imported: str) -> bool:
     if imported in ("curate.cli", "curate.run") and module not in ("curate.cli", "curate.run", "curate.executor"):
         return False
     if top in ("adapters", "filters", "manifests", "sharding"):
-        return target_top == top or any(imported == leaf or imported.startswith(leaf + ".") for leaf in LEAVES)
+        return target_top == top or _is_leaf(imported)
     if top == "train":
-        return target_top in ("train", "sharding") or imported in LEAVES
+        return target_top in ("train", "sharding") or _is_leaf(imported)
     if top == "curate":
         return target_top != "train"
     return True
@@ -57,3 +62,5 @@ def test_the_checker_catches_a_violation():
     assert not allowed("train.model", "adapters.synthetic")
     assert not allowed("sharding.format", "curate.run")
     assert allowed("sharding.format", "curate.codecs")
+    assert allowed("train.benchmarks", "curate.codecs.decode_depth_moge")
+    assert not allowed("train.data", "curate.config.resolve")
