@@ -116,11 +116,12 @@ class Head(nn.Module):
 
 class GeometryModel(nn.Module):
     def __init__(self, size: str = "small", delta_max: float = 0.1, decoder: str = "", encoder: str = "dinov3",
-                 registers: int = 0, hidden_ratio: int = 2, scale: str = "field", recover_shift: bool = True) -> None:
+                 registers: int = 0, hidden_ratio: int = 2, scale: str = "field", recover_shift: bool = True,
+                 layer_scale: float = 0.0) -> None:
         super().__init__()
         if scale not in SCALES:
             raise ValueError(f"model.scale {scale!r}: choose one of {', '.join(SCALES)}")
-        self.encoder = VisionTransformer(size, encoder, registers)
+        self.encoder = VisionTransformer(size, encoder, registers, layer_scale=layer_scale)
         self.layers = evenly_spaced_layers(self.encoder.depth)
         proj, widths = DECODERS[decoder or size]
         self.project = nn.ModuleList(nn.Conv2d(self.encoder.embed_dim, proj, 1) for _ in self.layers)
