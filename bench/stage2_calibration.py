@@ -43,7 +43,7 @@ CPU_RECIPE = ["model.size=tiny", "model.layer_scale=1.0", "data.width=64", "data
               "loss.local_align_resolutions=[8,6,4]", "loss.local_patches=[4,16,32]", "loss.local_min_points=16",
               "loss.align_anchors=16", "optim.encoder_freeze_steps=0", "optim.encoder_ramp_steps=0", "optim.ema=0.99"]
 STAGE1_RATES = ["optim.lr_encoder=3e-4", "optim.lr_decoder=1e-3"]
-STAGE2_RATES = ["optim.lr_encoder=1e-4", "optim.lr_decoder=3e-4", "optim.lr_fields=3e-3"]
+STAGE2_RATES = ["optim.lr_encoder=1e-4", "optim.lr_decoder=3e-4"]
 STAGE1_STEPS, STAGE2_STEPS = 300, 600
 NARROW_BAND = (55.0, 65.0)
 VARIANTS = {"full": [], "no_ray": ["model.delta_max=0.0"], "global": ["model.scale=global"],
@@ -258,7 +258,7 @@ def report(scores: dict, seconds: dict) -> None:
     pred_std, gt_std, gain = scores["image_dependence"]
     print(f"  Stage-1 map's dependence on the image: across-image std of log z {pred_std:.3f} (ground truth "
           f"{gt_std:.3f}); correlation with the GT beyond its average map {gain:+.3f}")
-    rows = [("full@0", "Stage 2 step 0 (ŝ = 1, Δ = 0)"), ("full", "Stage 2 (field + ray), 600 steps"),
+    rows = [("full@0", "Stage 2 step 0 (ŝ = 1: mean depth 1, Δ = 0)"), ("full", "Stage 2 (field + ray), 600 steps"),
             ("no_ray", "  ablation: ray correction off"), ("global", "  ablation: one global scale"),
             ("no_shift@0", "Stage 2 without shift recovery, step 0"), ("no_shift", "  … 600 steps")]
     for key, label in rows:

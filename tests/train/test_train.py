@@ -193,7 +193,7 @@ def test_stage2_from_the_stage1_checkpoint_lowers_metric_abs_rel(corpus, stage1,
     out = tmp_path / "stage2"
     code = train_main(["--config", STAGE2, "--out", str(out), *_sets(
         f"data.runs={corpus / 'train'}", f"init_from={stage1 / 'last.pt'}", "max_steps=300", "log_every=100",
-        "ckpt_every=300", "optim.lr_encoder=1e-4", "optim.lr_decoder=3e-4", "optim.lr_fields=3e-3")])
+        "ckpt_every=300", "optim.lr_encoder=1e-4", "optim.lr_decoder=3e-4")])
     assert code == 0
     run = subprocess.run([sys.executable, "-m", "train.eval", "--checkpoint", str(out / "ckpt-0.pt"), "--runs",
                           str(corpus / "heldout"), "--anchors", "64"], capture_output=True, text=True, cwd=REPO,
