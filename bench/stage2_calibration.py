@@ -21,6 +21,11 @@ z-shift first, as the trainer did before) and ``narrow`` (``full`` on ``narrow``
 Targets: ``full`` lowers metric AbsRel by ≥ 25 % from its step 0, and ray MaeDeg by ≥ 25 % from its step 0 and
 from the Stage-1 points' directions; ray correction on < off (ray MaeDeg); scale field < global scale (metric
 AbsRel); diverse < narrow on ``outside`` (metric AbsRel, by ≥ 10 %).
+
+What bounds them, printed above the Stage-2 rows: the best any FOV-blind camera does (ray), the Stage-1 map
+times the best single scale and times each image's own (metric), and how much the Stage-1 map depends on the
+image at all (`image_dependence`). A model that predicts one depth map and one field of view for every image
+cannot calibrate per image whatever Stage 2 does: it reaches the best single scale and the FOV-blind floor.
 """
 
 from __future__ import annotations
