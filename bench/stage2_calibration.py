@@ -21,11 +21,6 @@ z-shift first, as the trainer did before) and ``narrow`` (``full`` on ``narrow``
 Targets: ``full`` lowers metric AbsRel by ≥ 25 % from its step 0, and ray MaeDeg by ≥ 25 % from its step 0 and
 from the Stage-1 points' directions; ray correction on < off (ray MaeDeg); scale field < global scale (metric
 AbsRel); diverse < narrow on ``outside`` (metric AbsRel, by ≥ 10 %).
-
-What bounds them, printed above the Stage-2 rows: the best any FOV-blind camera does (ray), the Stage-1 map
-times the best single scale and times each image's own (metric), and how much the Stage-1 map depends on the
-image at all (`image_dependence`). A model that predicts one depth map and one field of view for every image
-cannot calibrate per image whatever Stage 2 does: it reaches the best single scale and the FOV-blind floor.
 """
 
 from __future__ import annotations
@@ -43,12 +38,12 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 # The README's CPU recipe (train/README section "On a CPU").
-CPU_RECIPE = ["model.size=tiny", "model.layer_scale=1.0", "data.width=64", "data.height=48", "data.batch_size=4",
-              "data.workers=0", "model.tokens=[12,12]", "model.eval_tokens=12", "loss.global_align_resolution=16",
+CPU_RECIPE = ["model.size=tiny", "data.width=64", "data.height=48", "data.batch_size=4", "data.workers=0",
+              "model.tokens=[12,12]", "model.eval_tokens=12", "loss.global_align_resolution=16",
               "loss.local_align_resolutions=[8,6,4]", "loss.local_patches=[4,16,32]", "loss.local_min_points=16",
               "loss.align_anchors=16", "optim.encoder_freeze_steps=0", "optim.encoder_ramp_steps=0", "optim.ema=0.99"]
 STAGE1_RATES = ["optim.lr_encoder=3e-4", "optim.lr_decoder=1e-3"]
-STAGE2_RATES = ["optim.lr_encoder=1e-4", "optim.lr_decoder=3e-4"]
+STAGE2_RATES = ["optim.lr_encoder=1e-4", "optim.lr_decoder=3e-4", "optim.lr_fields=3e-3"]
 STAGE1_STEPS, STAGE2_STEPS = 300, 600
 NARROW_BAND = (55.0, 65.0)
 VARIANTS = {"full": [], "no_ray": ["model.delta_max=0.0"], "global": ["model.scale=global"],
@@ -163,44 +158,6 @@ def scale_floors(checkpoint: str, runs: list[str]) -> tuple[float, float]:
     return abs_rel([one] * len(pairs)), abs_rel(own)
 
 
-def image_dependence(checkpoint: str, runs: list[str]) -> tuple[float, float, float]:
-    """How much the relative map depends on the image: the across-sample standard deviation, per pixel, of each
-    map's log depth minus its own mean (a map that ignores the image scores 0), for the model (``checkpoint``)
-    and for the ground truth, and the predicted maps' mean per-image correlation with the ground truth minus
-    that of their average map (0: the model predicts one map for every image). Every sample is resized to the
-    first one's size (nearest)."""
-    import numpy as np
-    import torch
-    import torch.nn.functional as F
-
-    from sharding.stream import Stream
-    from sharding.torch_stream import collate
-    from train.data import to_device
-    from train.eval import load_model
-
-    model, cfg, _ = load_model(checkpoint, "cpu")
-    stream = Stream(runs)
-    pred, gt, size = [], [], None
-    with torch.no_grad():
-        for row in range(len(stream.catalogue)):
-            batch = to_device(collate([stream.read_row(row)], 0), torch.device("cpu"))
-            size = size or tuple(batch["depth"].shape[-2:])
-            log_z = model(batch["rgb"], cfg["model"]["eval_tokens"], metric=False)["points"][..., 2].log()
-            log_d = torch.where(batch["valid"], batch["depth"].float(), torch.nan).log()
-            for maps, out in ((log_z, pred), (log_d, gt)):
-                maps = F.interpolate(maps[:, None].double(), size, mode="nearest")[0, 0].numpy()
-                out.append(maps - np.nanmean(maps))
-    pred, gt = np.array(pred), np.array(gt)
-
-    def correlation(a, b):
-        known = np.isfinite(b)
-        return np.corrcoef(a[known], b[known])[0, 1]
-
-    mean_map = pred.mean(0)
-    gain = np.mean([correlation(p, g) - correlation(mean_map, g) for p, g in zip(pred, gt, strict=True)])
-    return float(pred.std(0).mean()), float(np.nanstd(gt, 0).mean()), float(gain)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="", help="keep runs and checkpoints here (default: a temporary folder)")
@@ -237,7 +194,6 @@ def main() -> None:
     total_s = time.perf_counter() - began
     scores["fov_blind_floor"] = fov_blind_floor([data["heldout"]])
     scores["scale_floors"] = scale_floors(init, [data["heldout"]])
-    scores["image_dependence"] = image_dependence(init, [data["heldout"]])
     report(scores, {"data": data_s, "stage1": s1_s, **{f"stage2 {k}": v for k, v in s2_s.items()},
                     "total": total_s})
 
@@ -260,10 +216,7 @@ def report(scores: dict, seconds: dict) -> None:
     blind, own = scores["scale_floors"]
     print(f"  Stage-1 map × the best single scale         {blind:13.3f}   (blind to each scene's size)")
     print(f"  Stage-1 map × each image's best scale       {own:13.3f}   (a perfect scale head)")
-    pred_std, gt_std, gain = scores["image_dependence"]
-    print(f"  Stage-1 map's dependence on the image: across-image std of log z {pred_std:.3f} (ground truth "
-          f"{gt_std:.3f}); correlation with the GT beyond its average map {gain:+.3f}")
-    rows = [("full@0", "Stage 2 step 0 (ŝ = 1: mean depth 1, Δ = 0)"), ("full", "Stage 2 (field + ray), 600 steps"),
+    rows = [("full@0", "Stage 2 step 0 (ŝ = 1, Δ = 0)"), ("full", "Stage 2 (field + ray), 600 steps"),
             ("no_ray", "  ablation: ray correction off"), ("global", "  ablation: one global scale"),
             ("no_shift@0", "Stage 2 without shift recovery, step 0"), ("no_shift", "  … 600 steps")]
     for key, label in rows:

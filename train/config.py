@@ -49,9 +49,6 @@ DEFAULTS: dict = {
         "encoder": "dinov3",      # dinov3 (the paper's: patch 16, RoPE, storage tokens) | dinov2 (MoGe's: patch 14)
         "size": "large",          # tiny | small | base | large (ViT-Ti/S/B/L; tiny has no official weights)
         "registers": 0,           # DINOv2 register tokens: 0, or 4 for the dinov2_vit*14_reg checkpoints
-        "layer_scale": 0.0,       # LayerScale γ at init; 0 = the family's (DINOv3 1e-5, DINOv2 1.0). Only a
-                                  # randomly initialised encoder uses it (pretrained weights set γ): the CPU
-                                  # recipe's from-scratch ViT-Ti needs 1, see `train.vit.VisionTransformer`
         "decoder": "",            # decoder widths by size name; empty = as the encoder
         "hidden_ratio": 2,        # residual blocks' hidden width / stage width (MoGe-1: 2)
         "pretrained": "",         # the official DINOv2 / DINOv3 state dict (.pth), loaded strictly by name

@@ -13,13 +13,12 @@
   y = v′·z), the validity mask (sigmoid), and for Stage 2 the scale (``scale = "field"``: the paper's
   pixel-wise ŝ = exp(·) head; ``"global"``: one ŝ per image from the CLS token, MoGe-2's metric-scale MLP, the
   paper's "global scale" ablation) and the 2-channel ray correction Δ.
-- **Stage 2** (``metric_points``): ``ŝ · apply_delta_to_ray(unit_depth(P̂ + (0, 0, t)), Δ)``, where t is the z-shift that
+- **Stage 2** (``metric_points``): ``ŝ · apply_delta_to_ray(P̂ + (0, 0, t), Δ)``, where t is the z-shift that
   makes the relative map P̂ a pinhole camera's (MoGe's ``recover_focal_shift``, not differentiated; ``recover_shift
   = False`` uses P̂ itself). The relative map's shift is free under every relative loss, so its directions are
   off by an arbitrary amount; recovering it first, as MoGe's inference does, gives the ray correction and the
-  scale field a camera-frame map to calibrate. Its scale is free too, so the map is calibrated in the gauge of
-  unit mean depth (`unit_depth`): ŝ carries the whole metric scale, and the metric losses reach P̂'s shape and
-  directions but not that scale.
+  scale field a camera-frame map to calibrate. Its scale is free too: the metric losses reach P̂'s shape and
+  directions but not that scale (`fixed_gauge`), which ŝ carries alone.
 """
 
 from __future__ import annotations
@@ -64,20 +63,13 @@ def apply_delta_to_ray(points: torch.Tensor, delta: torch.Tensor, delta_max: flo
     return d * F.normalize(moved, dim=-1)
 
 
-def unit_depth(points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """The relative map in the gauge of unit mean depth: P̂ / c, c the mean z of each map over its ``mask``
-    (B×H×W; every pixel where a map's mask is empty), differentiated through c.
-
-    A relative map's global scale is free: no relative loss sees it, so it wanders during Stage 2 as the
-    encoder and decoder move (measured in 300 CPU steps: its median depth 0.61 → 0.35 with the scale field,
-    0.61 → 0.91 with one global scale), and a scale head calibrating P̂ itself chases that moving target, per
-    image. P̂ / c is the same map whatever that scale: the field's target s = p̄′ᵀp / ‖p̄′‖² becomes a property
-    of the image alone (its metric depth per unit of mean depth), and no metric loss can move P̂'s scale (the
-    gradient along it is exactly 0). At step 0 (ŝ = 1) the metric map has a mean depth of 1."""
-    weight = mask.to(points.dtype)
-    weight = torch.where(weight.sum((-2, -1), keepdim=True) > 0, weight, torch.ones_like(weight))
-    c = (points[..., 2] * weight).sum((-2, -1)) / weight.sum((-2, -1))
-    return points / c.clamp_min(1e-12)[..., None, None, None]
+def fixed_gauge(points: torch.Tensor) -> torch.Tensor:
+    """The relative map as it is, but with no gradient along its free global scale: P̂ / c · sg(c), c the mean
+    depth of each map. The forward value is P̂ itself; a loss on ŝ·P̂ can still move P̂'s shape and directions,
+    but not trade P̂'s scale against ŝ's — a direction no relative loss sees, along which P̂ and ŝ would otherwise
+    drift together (measured: P̂ shrinking 6× while ŝ grew in 600 CPU steps, ŝ chasing a moving target)."""
+    c = points[..., 2].mean((-2, -1)).abs().clamp_min(1e-12)[..., None, None, None]
+    return points / c * c.detach()
 
 
 class ResidualBlock(nn.Module):
@@ -124,12 +116,11 @@ class Head(nn.Module):
 
 class GeometryModel(nn.Module):
     def __init__(self, size: str = "small", delta_max: float = 0.1, decoder: str = "", encoder: str = "dinov3",
-                 registers: int = 0, hidden_ratio: int = 2, scale: str = "field", recover_shift: bool = True,
-                 layer_scale: float = 0.0) -> None:
+                 registers: int = 0, hidden_ratio: int = 2, scale: str = "field", recover_shift: bool = True) -> None:
         super().__init__()
         if scale not in SCALES:
             raise ValueError(f"model.scale {scale!r}: choose one of {', '.join(SCALES)}")
-        self.encoder = VisionTransformer(size, encoder, registers, layer_scale=layer_scale)
+        self.encoder = VisionTransformer(size, encoder, registers)
         self.layers = evenly_spaced_layers(self.encoder.depth)
         proj, widths = DECODERS[decoder or size]
         self.project = nn.ModuleList(nn.Conv2d(self.encoder.embed_dim, proj, 1) for _ in self.layers)
@@ -200,6 +191,6 @@ class GeometryModel(nn.Module):
         if self.recover_shift:
             _, shift = recover_focal_shift(points, mask > 0.5)
         camera = points + F.pad(shift[:, None, None, None], (2, 0)).expand_as(points)
-        corrected = apply_delta_to_ray(unit_depth(camera, mask > 0.5), raw["delta"], self.delta_max)
+        corrected = apply_delta_to_ray(fixed_gauge(camera), raw["delta"], self.delta_max)
         return {"points": points, "mask": mask, "scale": scale, "delta": raw["delta"], "shift": shift,
                 "points_corrected": corrected, "metric_points": scale[..., None] * corrected}

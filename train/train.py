@@ -61,8 +61,7 @@ def build_model(cfg: dict) -> GeometryModel:
     report on stderr; `train.vit.PretrainedError` unless every encoder tensor loads)."""
     m = cfg["model"]
     model = GeometryModel(m["size"], m["delta_max"], m["decoder"], encoder=m["encoder"], registers=m["registers"],
-                          hidden_ratio=m["hidden_ratio"], scale=m["scale"], recover_shift=m["recover_shift"],
-                          layer_scale=m.get("layer_scale", 0.0))  # older checkpoints: γ is in their weights
+                          hidden_ratio=m["hidden_ratio"], scale=m["scale"], recover_shift=m["recover_shift"])
     if m["pretrained"]:
         model.encoder.load_pretrained(m["pretrained"])
     return model

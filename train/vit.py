@@ -130,14 +130,14 @@ class Mlp(nn.Module):
 
 
 class Block(nn.Module):
-    def __init__(self, dim: int, heads: int, family: dict, layer_scale: float) -> None:
+    def __init__(self, dim: int, heads: int, family: dict) -> None:
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, eps=family["eps"])
         self.attn = Attention(dim, heads, family["mask_k_bias"])
-        self.ls1 = LayerScale(dim, layer_scale)
+        self.ls1 = LayerScale(dim, family["layer_scale"])
         self.norm2 = nn.LayerNorm(dim, eps=family["eps"])
         self.mlp = Mlp(dim, 4 * dim)
-        self.ls2 = LayerScale(dim, layer_scale)
+        self.ls2 = LayerScale(dim, family["layer_scale"])
 
     def forward(self, x: torch.Tensor, rope=None) -> torch.Tensor:
         x = x + self.ls1(self.attn(self.norm1(x), rope))
@@ -146,17 +146,9 @@ class Block(nn.Module):
 
 class VisionTransformer(nn.Module):
     """``family`` dinov2 | dinov3, ``size`` tiny | small | base | large; ``registers`` (DINOv2 only: 0, or 4 for
-    the ``_reg`` checkpoints). `forward_features` returns the LayerNorm-ed outputs of chosen blocks.
+    the ``_reg`` checkpoints). `forward_features` returns the LayerNorm-ed outputs of chosen blocks."""
 
-    ``layer_scale``: the LayerScale γ every block starts with; 0 = the family's (DINOv2 1.0, DINOv3 1e-5, as their
-    code). It only matters without pretrained weights (a checkpoint sets γ): DINOv3's 1e-5 suits its long
-    pre-training, but a randomly initialised encoder trained for a few hundred steps (the CPU recipe) keeps
-    every block at ~γ·(attention, MLP) ≈ 0 throughout — measured: |γ| ≈ 0.003 after 300 Stage-1 steps, so each
-    token saw only its own patch, and the model predicted the same depth map and field of view for every image
-    (across-image std of log z 0.04 against the ground truth's 0.49). Such runs set it to 1 (no damping)."""
-
-    def __init__(self, size: str = "small", family: str = "dinov2", registers: int = 0, pos_grid: int = 37,
-                 layer_scale: float = 0.0) -> None:
+    def __init__(self, size: str = "small", family: str = "dinov2", registers: int = 0, pos_grid: int = 37) -> None:
         super().__init__()
         if size not in SIZES:
             raise ValueError(f"model.size {size!r}: choose one of {', '.join(SIZES)}")
@@ -180,9 +172,7 @@ class VisionTransformer(nn.Module):
                 self.register_tokens = nn.Parameter(torch.zeros(1, registers, dim))
             # dinov2 hub: the _reg models interpolate with antialias and no offset, the others offset 0.1
             self.interpolate_offset, self.interpolate_antialias = (0.0, True) if registers else (0.1, False)
-        if layer_scale < 0:
-            raise ValueError(f"layer_scale {layer_scale!r}: expected γ > 0, or 0 for the family's")
-        self.blocks = nn.ModuleList(Block(dim, heads, spec, layer_scale or spec["layer_scale"]) for _ in range(depth))
+        self.blocks = nn.ModuleList(Block(dim, heads, spec) for _ in range(depth))
         self.norm = nn.LayerNorm(dim, eps=spec["eps"])
         self._init_weights()
 

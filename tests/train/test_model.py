@@ -125,13 +125,10 @@ def test_outputs_at_the_input_size_with_their_ranges(encoder):
     assert out["points"].shape == (2, 45, 61, 3) and out["delta"].shape == (2, 45, 61, 2)
     assert (out["points"][..., 2] > 0).all()
     assert ((out["mask"] >= 0) & (out["mask"] <= 1)).all()
-    # Stage 2 starts as the identity on the shift-recovered map in the gauge of unit mean depth: ŝ = 1, Δ = 0
+    # Stage 2 starts as the identity on the shift-recovered map: ŝ = 1, Δ = 0
     assert torch.equal(out["scale"], torch.ones_like(out["scale"]))
     camera = out["points"] + torch.stack([0 * out["shift"], 0 * out["shift"], out["shift"]], -1)[:, None, None]
-    known = out["mask"] > 0.5
-    mean_z = torch.stack([camera[i, ..., 2][known[i]].mean() if known[i].any() else camera[i, ..., 2].mean()
-                          for i in range(2)])
-    assert torch.allclose(out["metric_points"], camera / mean_z[:, None, None, None], rtol=1e-5, atol=1e-5)
+    assert torch.allclose(out["metric_points"], camera, rtol=1e-5, atol=1e-5)
 
 
 def test_the_global_scale_ablation_has_one_scale_per_image():
@@ -160,32 +157,17 @@ def test_the_recovered_shift_puts_a_shifted_pinhole_map_back_in_the_camera_frame
         assert focal.item() == pytest.approx(50 / (math.hypot(w, h) / 2), rel=1e-5)  # f over the half diagonal
 
 
-def test_the_relative_maps_free_scale_never_reaches_the_metric_map():
-    """ŝ·P̂ is unchanged by P̂ → λP̂, ŝ → ŝ/λ, and no relative loss sees λ, so P̂'s scale wanders in Stage 2 and a
-    head calibrating P̂ chases it. The metric path calibrates `unit_depth`(P̂): the same map for every λ (forward),
-    no gradient along λ, and unit mean depth over the mask."""
-    from train.model import unit_depth
+def test_the_metric_losses_cannot_trade_the_relative_maps_scale_against_the_scale_field():
+    """ŝ·P̂ is unchanged by P̂ → λP̂, ŝ → ŝ/λ, and no relative loss sees λ: left free, P̂ and ŝ drift along it. The
+    metric path passes P̂ through `fixed_gauge`: the same values, no gradient along P̂'s global scale."""
+    from train.model import fixed_gauge
 
     torch.manual_seed(0)
     points = (torch.rand(2, 6, 8, 3) + torch.tensor([0.0, 0.0, 1.0])).requires_grad_()
-    mask = torch.rand(2, 6, 8) > 0.3
-    gauged = unit_depth(points, mask)
-    assert torch.allclose(unit_depth(7.5 * points, mask), gauged, rtol=1e-6)
-    assert all(torch.allclose(gauged[i, ..., 2][mask[i]].mean(), torch.tensor(1.0)) for i in range(2))
-    assert torch.allclose(unit_depth(points, torch.zeros_like(mask)), points / points[..., 2].mean((1, 2))[
-        :, None, None, None])  # an empty mask: every pixel
+    gauged = fixed_gauge(points)
+    assert torch.allclose(gauged, points, rtol=1e-6)
     target = torch.rand(2, 6, 8, 3) * 5
     ((3.0 * gauged - target).abs().sum()).backward()
     along_scale = (points.grad * points).sum((1, 2, 3))  # d/dλ of the loss at P̂ → λP̂
     assert along_scale.abs().max() < 1e-4 * points.grad.abs().sum()
     assert points.grad.abs().sum() > 1  # shape and directions still learn
-
-    model = GeometryModel("tiny").eval()
-    rgb = torch.randint(0, 256, (2, 3, 48, 64), dtype=torch.uint8)
-    with torch.no_grad():
-        before = model(rgb, 12)["metric_points"]
-        model.heads["points"].out.bias[2] += math.log(4.0)  # the relative map 4× deeper: z = exp(ℓ)
-        after = model(rgb, 12)["metric_points"]
-    assert torch.allclose(after, before, rtol=1e-4, atol=1e-5)
-
-

@@ -17,11 +17,9 @@ from train.train import WeightAverage, encoder_ramp, group_rates, tokens_for_ste
 from train.train import main as train_main  # noqa: E402
 
 # The README's CPU recipe: a ViT-Ti/16 on 64×48 crops with 12 tokens (its 3×4 grid is the crop), small alignment
-# samples, no encoder freeze (the tiny encoder starts random: there are no pretrained features to protect), its
-# blocks undamped (LayerScale γ = 1: see test_the_cpu_recipes_random_encoder_sees_the_whole_image) and a short EMA;
-# a few steps per second on 2 cores.
-TINY = ["model.size=tiny", "model.layer_scale=1.0", "data.width=64", "data.height=48", "data.batch_size=4",
-        "data.workers=1",
+# samples, no encoder freeze (the tiny encoder starts random: there are no pretrained features to protect) and a
+# short EMA; a few steps per second on 2 cores.
+TINY = ["model.size=tiny", "data.width=64", "data.height=48", "data.batch_size=4", "data.workers=1",
         "model.tokens=[12,12]", "model.eval_tokens=12", "loss.global_align_resolution=16",
         "loss.local_align_resolutions=[8,6,4]", "loss.local_patches=[4,16,32]", "loss.local_min_points=16",
         "loss.align_anchors=16", "optim.encoder_freeze_steps=0", "optim.encoder_ramp_steps=0", "optim.ema=0.99"]
@@ -77,30 +75,6 @@ def test_moges_encoder_warm_up_and_the_papers_halving():
     assert group_rates(cfg, 500) == {"encoder": 0.0, "decoder": 1.0, "fields": 1.0}
     assert group_rates(cfg, 1500)["encoder"] == 0.5 and group_rates(cfg, 45000) == {"encoder": 0.25,
                                                                                    "decoder": 0.25, "fields": 0.25}
-
-
-def test_the_cpu_recipes_random_encoder_sees_the_whole_image():
-    """A randomly initialised DINOv3 encoder with the family's LayerScale γ = 1e-5 is its patch embedding: its
-    blocks add ~1e-5 of attention, so a token never sees past its own 16×16 patch (after 300 Stage-1 steps
-    |γ| ≈ 0.003, and the model predicted one depth map and one field of view for every image). The CPU recipe
-    starts γ at 1: a change in one corner of the image moves the features of the opposite corner's token."""
-    from train.train import build_model
-
-    def far_token_change(sets):
-        model = build_model(config.load(STAGE1, sets)).eval()
-        image = torch.rand(1, 3, 48, 64, generator=torch.Generator().manual_seed(0))
-        other = image.clone()
-        other[..., :16, :16] = torch.rand(3, 16, 16, generator=torch.Generator().manual_seed(1))
-        with torch.no_grad():
-            a, b = (model.encoder.forward_features(x, model.layers)[0][-1][0, :, -1, -1] for x in (image, other))
-        return float((a - b).norm() / a.norm())
-
-    assert far_token_change(TINY) > 0.01
-    assert far_token_change([s for s in TINY if not s.startswith("model.layer_scale")]) < 1e-3
-    model = build_model(config.load(STAGE1, [*TINY, "model.encoder=dinov2"]))
-    assert all(float(p.min()) == float(p.max()) == 1.0 for n, p in model.encoder.named_parameters() if "gamma" in n)
-    with pytest.raises(config.ConfigError, match="model.layer_scale"):
-        config.load(STAGE1, ["model.layer_scale=[1]"])
 
 
 def test_the_token_schedule_starts_at_the_lowest_count():
@@ -193,7 +167,7 @@ def test_stage2_from_the_stage1_checkpoint_lowers_metric_abs_rel(corpus, stage1,
     out = tmp_path / "stage2"
     code = train_main(["--config", STAGE2, "--out", str(out), *_sets(
         f"data.runs={corpus / 'train'}", f"init_from={stage1 / 'last.pt'}", "max_steps=300", "log_every=100",
-        "ckpt_every=300", "optim.lr_encoder=1e-4", "optim.lr_decoder=3e-4")])
+        "ckpt_every=300", "optim.lr_encoder=1e-4", "optim.lr_decoder=3e-4", "optim.lr_fields=3e-3")])
     assert code == 0
     run = subprocess.run([sys.executable, "-m", "train.eval", "--checkpoint", str(out / "ckpt-0.pt"), "--runs",
                           str(corpus / "heldout"), "--anchors", "64"], capture_output=True, text=True, cwd=REPO,
