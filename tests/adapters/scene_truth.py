@@ -191,3 +191,20 @@ def assert_depth_seen(sample, u, v, expected_z, seen, minimum: int = 200) -> Non
     assert use.sum() >= minimum
     error = np.abs(depth[use] / expected_z[use] - 1)
     assert np.mean(error < 1e-2) > 0.99 and np.median(error) < 2e-3, (np.mean(error < 1e-2), np.median(error))
+
+
+def assert_lands_where_the_source_projects(first, second, rows, cols, source_uvz, seen, *, atol: float,
+                                           rtol: float, inside_more_than: int = 300, minimum: int = 200) -> None:
+    """The cross-frame check of a posed source. Frame 1's depth at pixels (rows, cols), back-projected with the
+    adapter's K and pose and projected with frame 2's, lands where the source's own camera model puts the same
+    world points (``source_uvz`` = its u, v and planar z in frame 2): within ``atol`` pixels and ``rtol`` in z,
+    over more than ``inside_more_than`` points inside the image. Then frame 2's own depth, where it sees them
+    (``seen``, restricted here to those inside), is their depth (`assert_depth_seen`)."""
+    u, v, z = source_uvz
+    h, w = second.depth.shape
+    inside = (u > 0) & (u < w - 1) & (v > 0) & (v < h - 1)
+    assert inside.sum() > inside_more_than
+    got_u, got_v, got_z = adapter_pixels(second, adapter_points(first, rows, cols))
+    np.testing.assert_allclose(np.stack([got_u, got_v], -1)[inside], np.stack([u, v], -1)[inside], atol=atol)
+    np.testing.assert_allclose(got_z[inside], z[inside], rtol=rtol)
+    assert_depth_seen(second, u, v, z, inside & seen, minimum=minimum)

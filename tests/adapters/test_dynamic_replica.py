@@ -104,15 +104,9 @@ def test_a_point_lands_where_pytorch3d_projects_it_in_the_other_frame(tmp_path):
     rows, cols = truth.pixel_grid(H, W, step=3)
     world = worlds[0][rows, cols]
     keep = np.isfinite(world).all(-1)
-    col, row, z = pytorch3d_pixels(records[1]["viewpoint"], world[keep])
-    inside = (col > 0) & (col < W - 1) & (row > 0) & (row < H - 1)
-    assert inside.sum() > 300
-    got_u, got_v, got_z = truth.adapter_pixels(second, truth.adapter_points(first, rows[keep], cols[keep]))
-    np.testing.assert_allclose(got_u[inside], col[inside], atol=0.1)
-    np.testing.assert_allclose(got_v[inside], row[inside], atol=0.1)
-    np.testing.assert_allclose(got_z[inside], z[inside], rtol=1e-3)
-    seen = inside & truth.visible_from(truth.POSES[1][:3, 3], world[keep])
-    truth.assert_depth_seen(second, col, row, z, seen, minimum=200)
+    truth.assert_lands_where_the_source_projects(
+        first, second, rows[keep], cols[keep], pytorch3d_pixels(records[1]["viewpoint"], world[keep]),
+        truth.visible_from(truth.POSES[1][:3, 3], world[keep]), atol=0.1, rtol=1e-3)
 
 
 def test_scale_adjustment_right_camera_and_bad_records(tmp_path):

@@ -103,14 +103,9 @@ def test_a_point_seen_in_one_frame_lands_where_the_nerf_camera_of_the_other_puts
     rows, cols = truth.pixel_grid(H, W, step=3)
     world = worlds[0][rows, cols]
     keep = np.isfinite(world).all(-1)
-    col, row, z = nerf_project(truth.POSES[1] @ OPENCV_TO_NERF, world[keep])
-    inside = (col > 0) & (col < W - 1) & (row > 0) & (row < H - 1)
-    assert inside.sum() > 300
-    got_u, got_v, got_z = truth.adapter_pixels(second, truth.adapter_points(first, rows[keep], cols[keep]))
-    np.testing.assert_allclose(np.stack([got_u, got_v], -1)[inside], np.stack([col, row], -1)[inside], atol=1e-3)
-    np.testing.assert_allclose(got_z[inside], z[inside], rtol=1e-6)
-    seen = inside & truth.visible_from(truth.POSES[1][:3, 3], world[keep])
-    truth.assert_depth_seen(second, col, row, z, seen, minimum=200)  # frame 2's own depth where it sees the point
+    truth.assert_lands_where_the_source_projects(
+        first, second, rows[keep], cols[keep], nerf_project(truth.POSES[1] @ OPENCV_TO_NERF, world[keep]),
+        truth.visible_from(truth.POSES[1][:3, 3], world[keep]), atol=1e-3, rtol=1e-6)
 
 
 def test_float32_tree_nested_folders_keep_depth_beyond_655_m(tmp_path):

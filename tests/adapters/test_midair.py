@@ -104,17 +104,11 @@ def test_a_point_seen_in_one_frame_lands_where_the_authors_camera_model_puts_it_
     rows, cols = truth.pixel_grid(H, W, step=4)
     world = worlds[0][rows, cols]
     keep = np.isfinite(world).all(-1)
-    col, row, z = project_ned(positions[1], attitudes[1], world[keep])
-    inside = (col > 0) & (col < W - 1) & (row > 0) & (row < H - 1)
-    assert inside.sum() > 300
-    # the adapter's own depth (float16 disparity) back-projected in frame 1 and projected into frame 2 ...
-    got_u, got_v, got_z = truth.adapter_pixels(second, truth.adapter_points(first, rows[keep], cols[keep]))
-    np.testing.assert_allclose(got_u[inside], col[inside], atol=0.2)
-    np.testing.assert_allclose(got_v[inside], row[inside], atol=0.2)
-    np.testing.assert_allclose(got_z[inside], z[inside], rtol=2e-3)
-    # ... and frame 2's own depth there is that point's depth, where frame 2 sees it
-    seen = inside & truth.visible_from(truth.POSES[1][:3, 3], world[keep] @ NED_FROM_ZUP)  # back to z-up
-    truth.assert_depth_seen(second, col, row, z, seen, minimum=200)
+    # the adapter's own depth (float16 disparity) back-projected in frame 1 and projected into frame 2, and frame
+    # 2's own depth where it sees the point (visibility traced in z-up: the scene's frame)
+    truth.assert_lands_where_the_source_projects(
+        first, second, rows[keep], cols[keep], project_ned(positions[1], attitudes[1], world[keep]),
+        truth.visible_from(truth.POSES[1][:3, 3], world[keep] @ NED_FROM_ZUP), atol=0.2, rtol=2e-3)
 
 
 @pytest.mark.parametrize("bad", ["truncated", "no_ground_truth"])

@@ -113,13 +113,9 @@ def test_sky_at_image_or_4k_resolution_poses_and_six_dof_reprojection(tmp_path):
     world = written[0][1][rows, cols]
     camera = truth.to_camera(truth.POSES[1], world)  # extrinsics.txt of frame 2 is its world → camera
     u, v = FX * camera[:, 0] / camera[:, 2] + CX, FY * camera[:, 1] / camera[:, 2] + CY
-    inside = (u > 0) & (u < W - 1) & (v > 0) & (v < H - 1)
-    assert inside.sum() > 500
-    got_u, got_v, got_z = truth.adapter_pixels(second, truth.adapter_points(first, rows, cols))
-    np.testing.assert_allclose(np.stack([got_u, got_v], -1)[inside], np.stack([u, v], -1)[inside], atol=1e-4)
-    np.testing.assert_allclose(got_z[inside], camera[inside, 2], rtol=2e-6)
-    seen = inside & truth.visible_from(truth.POSES[1][:3, 3], world)
-    truth.assert_depth_seen(second, u, v, camera[:, 2], seen, minimum=500)  # frame 2 sees them at that depth
+    truth.assert_lands_where_the_source_projects(
+        first, second, rows, cols, (u, v, camera[:, 2]), truth.visible_from(truth.POSES[1][:3, 3], world),
+        atol=1e-4, rtol=2e-6, inside_more_than=500, minimum=500)
 
 
 def test_test_sequences_without_disparity_are_error_rows_and_a_bad_file_costs_one_frame(tmp_path):
