@@ -1,7 +1,8 @@
 """Encoders and decoders of every stored field. Nothing here unpickles; every decoder checks what it reads.
 
 - RGB: JPEG (quality given) or PNG, RGB channel order on both sides (OpenCV's BGR is converted here, once).
-- Depth: OpenEXR with one channel ``Z``, ZIP compression, half float by default or float32 on request.
+- Depth: OpenEXR with one channel ``Z``, ZIP compression (deflate level `ZIP_LEVEL` unless told), half float by
+  default or float32 on request.
   NaN (unknown) and +inf (sky) are stored as themselves. A finite value that half cannot hold (above 65504)
   is an error, never a silent saturation to +inf (which would read back as sky).
 - Meta: JSON, numpy-aware (arrays → nested lists, numpy scalars → numbers), keys sorted, so that the same
@@ -13,6 +14,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import struct
 from typing import Any
 
 import numpy as np
@@ -20,6 +22,10 @@ import numpy as np
 HALF_MAX = 65504.0
 DEPTH_PRECISIONS = ("half", "float32")
 RGB_FORMATS = ("jpg", "png")
+# The depth EXR's deflate level (libdeflate, 1–12; ``shard.depth_zip_level``). Level 4 is what the OpenEXR library
+# writes, byte for byte; level 1 encodes in about 0.8× its time for 2 % more bytes on sensor depth (NYUv2,
+# Taskonomy) and 18 % on smooth synthetic renders (bench/depth_codecs.py).
+ZIP_LEVEL = 1
 
 
 class CodecError(ValueError):
@@ -73,24 +79,106 @@ def read_image_file(path: str) -> np.ndarray:
 # -------------------------------------------------------------------------------------------------- depth
 
 
-def encode_depth_exr(depth: np.ndarray, precision: str = "half", channel: str = "Z") -> bytes:
-    """H×W depth → single-channel OpenEXR bytes (``Z`` unless told, ZIP). NaN and +inf are kept exactly."""
-    import OpenEXR
+def encode_depth_exr(depth: np.ndarray, precision: str = "half", channel: str = "Z",
+                     level: int = ZIP_LEVEL) -> bytes:
+    """H×W depth → single-channel OpenEXR bytes (``Z`` unless told, ZIP at deflate ``level``). NaN and +inf are
+    kept exactly.
 
+    Written by `write_zip_exr`, not by the OpenEXR library's writer (the same libdeflate, at level 4, behind a
+    binding that costs about a millisecond a 640×480 frame): any OpenEXR reader reads it, to the same pixel bits.
+    At level 4 the file is the library's, byte for byte."""
     if precision not in DEPTH_PRECISIONS:
         raise CodecError(f"depth precision {precision!r} is not one of {', '.join(DEPTH_PRECISIONS)}")
-    if depth.ndim != 2:
-        raise CodecError(f"depth must be H×W, got shape {depth.shape}")
+    if depth.ndim != 2 or not depth.size:
+        raise CodecError(f"depth must be a non-empty H×W array, got shape {depth.shape}")
     depth = np.ascontiguousarray(depth, dtype=np.float32)
     if precision == "half":
         _check_half_range(depth)
-        pixels = to_half(depth)
-    else:
-        pixels = depth
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    buf = io.BytesIO()
-    OpenEXR.File(header, {channel: np.ascontiguousarray(pixels)}).write(buf)
-    return buf.getvalue()
+        return write_zip_exr(to_half(depth), channel, level)
+    return write_zip_exr(depth, channel, level)
+
+
+# OpenEXR's pixel types and the file's fixed numbers (openexr.com/en/latest/OpenEXRFileLayout.html; the values
+# are AcademySoftwareFoundation/openexr src/lib/OpenEXRCore/openexr_attr.h, `exr_pixel_type_t` and
+# `exr_compression_t`; 16 scanlines per ZIP chunk: compression.c `exr_compression_lines_per_chunk`).
+_EXR_MAGIC_AND_VERSION = b"\x76\x2f\x31\x01" + b"\x02\x00\x00\x00"  # 20000630, version 2, single-part scanline
+_EXR_PIXEL_TYPES = {np.dtype(np.float16): 1, np.dtype(np.float32): 2}
+_EXR_ZIP, _ZIP_LINES = 3, 16
+
+
+def _attribute(name: str, kind: str, value: bytes) -> bytes:
+    return name.encode() + b"\0" + kind.encode() + b"\0" + struct.pack("<i", len(value)) + value
+
+
+def _exr_header(width: int, height: int, channel: str, pixel_type: int) -> bytes:
+    """The attributes the OpenEXR library writes for a scanline image, in its order (sorted by name)."""
+    if not channel.isascii() or not channel.isprintable() or not 0 < len(channel) <= 31:
+        raise CodecError(f"EXR channel name {channel!r} must be 1–31 printable ASCII characters")
+    window = struct.pack("<4i", 0, 0, width - 1, height - 1)
+    channels = channel.encode() + b"\0" + struct.pack("<iB3xii", pixel_type, 0, 1, 1) + b"\0"
+    return b"".join((
+        _attribute("channels", "chlist", channels),
+        _attribute("compression", "compression", bytes([_EXR_ZIP])),
+        _attribute("dataWindow", "box2i", window),
+        _attribute("displayWindow", "box2i", window),
+        _attribute("lineOrder", "lineOrder", b"\0"),  # increasing y
+        _attribute("pixelAspectRatio", "float", struct.pack("<f", 1.0)),
+        _attribute("screenWindowCenter", "v2f", struct.pack("<2f", 0.0, 0.0)),
+        _attribute("screenWindowWidth", "float", struct.pack("<f", 1.0)),
+        _attribute("type", "string", b"scanlineimage"),
+    )) + b"\0"
+
+
+def zip_predict(chunks: np.ndarray) -> np.ndarray:
+    """OpenEXR's ZIP pre-pass on each row of a (chunks × bytes) uint8 array whose rows have an even length: the
+    even bytes, then the odd ones, then each byte minus its predecessor plus 128 (mod 256), the first kept. It is
+    ``internal_zip_deconstruct_bytes`` in AcademySoftwareFoundation/openexr src/lib/OpenEXRCore/internal_zip.c.
+    The even and odd bytes are the low and high bytes of little-endian 16-bit words (2.4× a strided copy)."""
+    half = chunks.shape[1] // 2
+    words = chunks.view("<u2")
+    reordered = np.empty_like(chunks)
+    np.copyto(reordered[:, :half], words, casting="unsafe")  # the low byte
+    np.right_shift(words, 8, out=reordered[:, half:], casting="unsafe")
+    predicted = np.empty_like(chunks)
+    predicted[:, 0] = reordered[:, 0]
+    np.subtract(reordered[:, 1:], reordered[:, :-1], out=predicted[:, 1:])
+    predicted[:, 1:] += np.uint8(128)
+    return predicted
+
+
+def write_zip_exr(pixels: np.ndarray, channel: str = "Z", level: int = ZIP_LEVEL) -> bytes:
+    """A single-channel half or float32 H×W image as a ZIP-compressed scanline OpenEXR file.
+
+    Each chunk of 16 lines is `zip_predict`-ed and deflated into zlib's format; a chunk that deflate would not
+    shrink is stored as it is, as the OpenEXR library does (`apply_zip_impl`, internal_zip.c), and its readers
+    take a chunk whose size equals the raw size as uncompressed. The offset table points at each chunk (y,
+    size, data). Deflate is libdeflate's (the `deflate` package), the library OpenEXR itself links: its output
+    is a function of the input and the level alone. (ISA-L, 2.3× faster, was tried and dropped: in about one
+    sample in a thousand it deflated the same chunk to other bytes, and shards must be byte-identical.)"""
+    import deflate
+
+    pixel_type = _EXR_PIXEL_TYPES.get(pixels.dtype)
+    if pixel_type is None or pixels.ndim != 2 or not pixels.size:
+        raise CodecError(f"EXR pixels must be a non-empty H×W half or float32 array, got {pixels.dtype} {pixels.shape}")
+    height, width = pixels.shape
+    lines = np.ascontiguousarray(pixels, dtype=pixels.dtype.newbyteorder("<")).view(np.uint8).reshape(height, -1)
+    full = height // _ZIP_LINES
+    blocks = [lines[:full * _ZIP_LINES].reshape(full, -1)] if full else []
+    if height % _ZIP_LINES:
+        blocks.append(lines[full * _ZIP_LINES:].reshape(1, -1))
+    header = _EXR_MAGIC_AND_VERSION + _exr_header(width, height, channel, pixel_type)
+    position = len(header) + 8 * (full + (height % _ZIP_LINES > 0))
+    offsets, parts = [], []
+    y = 0
+    for block in blocks:
+        for raw, predicted in zip(block, zip_predict(block), strict=True):
+            data = deflate.zlib_compress(predicted, level)
+            data = data if len(data) < len(raw) else raw.tobytes()
+            offsets.append(position)
+            parts += (struct.pack("<ii", y, len(data)), data)
+            position += 8 + len(data)
+            y += _ZIP_LINES
+    return b"".join((header, np.asarray(offsets, "<u8").tobytes(), *parts))
 
 
 def to_half(values: np.ndarray) -> np.ndarray:
@@ -101,7 +189,7 @@ def to_half(values: np.ndarray) -> np.ndarray:
     import cv2
 
     values = np.ascontiguousarray(values, dtype=np.float32)
-    return cv2.multiply(values, 1.0, dtype=cv2.CV_16F) if values.size else values.astype(np.float16)
+    return _convert_with_opencv(values, cv2.CV_16F, np.float16)
 
 
 def from_half(values: np.ndarray) -> np.ndarray:
@@ -109,12 +197,30 @@ def from_half(values: np.ndarray) -> np.ndarray:
     import cv2
 
     values = np.ascontiguousarray(values, dtype=np.float16)
-    return cv2.multiply(values, 1.0, dtype=cv2.CV_32F) if values.size else values.astype(np.float32)
+    return _convert_with_opencv(values, cv2.CV_32F, np.float32)
+
+
+def _convert_with_opencv(values: np.ndarray, cv_type: int, dtype: type) -> np.ndarray:
+    """``values.astype(dtype)`` through OpenCV, as one single-channel 2-D matrix of the same shape. Tiny arrays go
+    through numpy: OpenCV takes an array of at most 4 elements beside a scalar for a 4-vector (a 1×1 map came
+    back 4×1)."""
+    import cv2
+
+    if values.size <= 64:
+        return values.astype(dtype)
+    matrix = values.reshape(1, -1) if values.ndim != 2 else values
+    return cv2.multiply(matrix, 1.0, dtype=cv_type).reshape(values.shape)
 
 
 def _check_half_range(depth: np.ndarray) -> None:
-    """`CodecError` if a finite value's magnitude exceeds `HALF_MAX` (three compare passes)."""
-    outside = np.count_nonzero(depth > HALF_MAX) + np.count_nonzero(depth < -HALF_MAX)
+    """`CodecError` if a finite value's magnitude exceeds `HALF_MAX`. The NaN-ignoring extremes settle it for
+    most maps (two reductions, a fifth of a compare-and-count pass each); with sky (+inf) present, or beyond the
+    range, it counts."""
+    flat = depth.reshape(-1)
+    low, high = np.fmin.reduce(flat), np.fmax.reduce(flat)
+    if -HALF_MAX <= low and high <= HALF_MAX:
+        return
+    outside = np.count_nonzero(depth > HALF_MAX) + (np.count_nonzero(depth < -HALF_MAX) if low < -HALF_MAX else 0)
     if outside and outside > np.count_nonzero(np.isinf(depth)):
         finite = np.isfinite(depth)
         largest = max(np.max(depth, where=finite, initial=0.0), -np.min(depth, where=finite, initial=0.0))

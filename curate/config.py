@@ -18,7 +18,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from curate.codecs import DEPTH_PRECISIONS, RGB_FORMATS
+from curate.codecs import DEPTH_PRECISIONS, RGB_FORMATS, ZIP_LEVEL
 from curate.sample import LABEL_TYPES
 
 BASE_DEFAULTS: dict[str, Any] = {
@@ -36,6 +36,7 @@ BASE_DEFAULTS: dict[str, Any] = {
     "shard.rgb_format": "jpg",
     "shard.jpeg_quality": 95,
     "shard.depth_precision": "half",
+    "shard.depth_zip_level": ZIP_LEVEL,
     "shard.store_dropped": False,
 }
 CHOICES: dict[str, tuple[str, ...]] = {
@@ -45,7 +46,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
 }
 POSITIVE_INTS = ("run.units_per_task", "shard.max_bytes", "shard.jpeg_quality", "source.max_file_bytes",
                  "source.max_pixels")
-INT_RANGES = {"shard.jpeg_quality": (1, 100)}
+INT_RANGES = {"shard.jpeg_quality": (1, 100), "shard.depth_zip_level": (1, 12)}
 # Knobs that change how a run goes, not what it writes: left out of the config hash.
 NOT_HASHED = ("workers", "strict", "out", "executor", "address")
 EXECUTORS = ("local", "ray")

@@ -296,8 +296,66 @@ def interpolate_pose(times: np.ndarray, quaternions: np.ndarray, translations: n
 
 
 def percentiles(values: np.ndarray, q: list[float] | tuple[float, ...]) -> list[float]:
-    """``np.percentile(values, q)``, to the last bit, about twice as fast on the 16k–64k depth probes that the
-    filters and the manifest take per sample: numpy's selection runs on the sorted values (the vectorised sort
-    is cheap, and selection on sorted input is cheaper than on the raw probe; the order statistics, and so the
-    result, are the same)."""
-    return [float(v) for v in np.percentile(np.sort(np.asarray(values).ravel()), q)]
+    """``np.percentile(values, q)`` (its default ``linear`` method), to the last bit, for finite values, in a
+    fraction of its time on the 16k–64k depth probes the filters and the manifest take per sample: the values are
+    sorted (numpy's vectorised sort), and the two order statistics around each virtual index ``(n − 1)·q/100``
+    are interpolated as numpy's ``_lerp`` does (numpy/lib/_function_base_impl.py, ``_QuantileMethods['linear']``,
+    ``_get_indexes``, ``_lerp``), instead of numpy's selection (which costs as much again on sorted input). NaN
+    in the values goes to numpy itself."""
+    ordered = np.sort(np.asarray(values).ravel())
+    if not ordered.size or np.isnan(ordered[-1]):
+        return [float(v) for v in np.percentile(ordered, q)]
+    virtual = (ordered.size - 1) * np.true_divide(np.asarray(q, dtype=np.float64), 100)
+    previous = np.floor(virtual)
+    following = previous + 1
+    last = virtual >= ordered.size - 1
+    previous[last] = following[last] = -1
+    first = virtual < 0
+    previous[first] = following[first] = 0
+    gamma = virtual - previous
+    low, high = ordered[previous.astype(np.intp)], ordered[following.astype(np.intp)]
+    step = high - low
+    value = np.where(gamma >= 0.5, high - step * (1 - gamma), low + step * gamma)
+    return [float(v) for v in value]
+
+
+def percentile(values: np.ndarray, q: float) -> float:
+    """``np.percentile(values, q)`` for one percentile given as a Python number, to the last bit, as `percentiles`
+    computes it; numpy interpolates a scalar ``q`` in the values' own dtype (its ``weak_q``: float32 values give
+    a float32 result), a list in float64."""
+    ordered = np.sort(np.asarray(values).ravel())
+    if not ordered.size or np.isnan(ordered[-1]):
+        return float(np.percentile(ordered, q))
+    virtual = (ordered.size - 1) * np.true_divide(q, 100)
+    if virtual >= ordered.size - 1:
+        return float(ordered[-1])
+    previous = int(np.floor(virtual))
+    gamma = float(virtual - previous)
+    low, high = ordered[previous], ordered[previous + 1]
+    step = high - low
+    return float(high - step * (1 - gamma) if gamma >= 0.5 else low + step * gamma)
+
+
+def shrink_area(image: np.ndarray, long_side: int) -> np.ndarray:
+    """A uint8 H×W or H×W×C image shrunk by area averaging so that its long side is ``long_side`` (never
+    enlarged): to ``round(w·s) × round(h·s)``, s = long_side / max(h, w), as one ``cv2.INTER_AREA`` resize would
+    give, but by exact halvings (OpenCV's vectorised 2×2 average) while both sides are even and at least twice
+    the target, then one INTER_AREA step from there. One resize from 1920×1280 straight to 320 px took 2.4 ms on
+    a grey image and 5.6 ms on a colour one (OpenCV's general area path); this takes a fifth to a half. Where the
+    target is one exact halving away (640×480 → 320×240) the result is the one resize's, pixel for pixel.
+    Otherwise it is a slightly different area filter: the last step weighs each 2ᵏ×2ᵏ block that a target
+    pixel's edge cuts as a whole, and each halving rounds, so on detail at the finest scale a pixel differs from
+    the one resize's by a few levels (on 1920×1280 renders, 0.4–0.8 levels on average)."""
+    import cv2
+
+    h, w = image.shape[:2]
+    scale = long_side / max(h, w)
+    if scale >= 1:
+        return image
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    while image.shape[1] % 2 == 0 and image.shape[0] % 2 == 0 and image.shape[1] >= 2 * size[0] \
+            and image.shape[0] >= 2 * size[1]:
+        image = cv2.resize(image, (image.shape[1] // 2, image.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    if (image.shape[1], image.shape[0]) != size:
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return image

@@ -24,7 +24,7 @@ from adapters._common import UnitError
 from curate.config import ConfigError, RunConfig
 from curate.executor import StrictError, run_tasks
 from curate.rundir import finalize
-from curate.sample import FrameError, Sample, SampleError
+from curate.sample import FrameError, Sample, SampleError, depth_census
 from curate.stats import TaskStats
 from curate.store import NotARunError, RunLock, Store, read_own_config, remove_run_files
 from manifests.schema import error_row, sample_row
@@ -287,7 +287,8 @@ def _process(item: Any, unit: str, ctx: _Context) -> dict:
 
 def _has_depth(depth: np.ndarray) -> bool:
     """Some pixel is a positive depth or sky (an all-zero or all-unknown map says nothing)."""
-    return bool(np.any(depth > 0))
+    census = depth_census(depth)
+    return census.high > 0  # +inf (sky) included; NaN (all unknown) compares false
 
 
 def _process_item(item: Any, unit: str, ctx: _Context) -> dict:
@@ -318,7 +319,8 @@ def _process_item(item: Any, unit: str, ctx: _Context) -> dict:
     try:
         members = encode_sample(
             item, rgb_format=values["shard.rgb_format"], jpeg_quality=values["shard.jpeg_quality"],
-            depth_precision=values["shard.depth_precision"], extra_meta={"scores": scores},
+            depth_precision=values["shard.depth_precision"], depth_zip_level=values["shard.depth_zip_level"],
+            extra_meta={"scores": scores},
         )
     except Exception as exc:  # noqa: BLE001 - CodecError, and what json/OpenCV raise on odd content
         return failed(item.key, f"encode_error: {type(exc).__name__}: {exc}"[:2000], item.scene)

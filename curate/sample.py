@@ -24,6 +24,7 @@ The point map is derived, never stored: ``points = depth * K⁻¹ [u, v, 1]ᵀ``
 from __future__ import annotations
 
 import re
+import weakref
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -115,7 +116,7 @@ def _check_depth(depth: Any, image_shape: tuple[int, int], fail) -> None:
         fail("depth", f"dtype must be float32, got {depth.dtype}")
     if depth.shape != tuple(image_shape):
         fail("depth", f"shape {depth.shape} does not match rgb {tuple(image_shape)}")
-    negative = np.count_nonzero(depth < 0)  # one pass; NaN compares false, -inf is caught here
+    negative = depth_census(depth).count_below(0.0)  # NaN compares false, -inf is counted
     if negative:
         if np.isneginf(depth).any():
             fail("depth", "-inf is not allowed (NaN = unknown, +inf = sky)")
@@ -167,3 +168,67 @@ class FrameError:
     key: str
     reason: str
     scene: str = ""
+
+
+class DepthCensus:
+    """The counts that validation, the filters and the manifest ask of one depth map, each taken once.
+
+    At 1920×1280 one pass over a map costs about 0.5 ms, and a sample used to take some fifteen (negative
+    values, any depth, NaN, sky, finite, below and above the depth range, twice). The census takes three (the
+    NaN count and NaN-ignoring ``np.fmin`` / ``np.fmax`` reductions), one more per infinity present, and answers
+    threshold counts from the extremes when they settle them (``count_below(t)`` is 0 when the smallest value is
+    ≥ t), counting only when they do not. Every answer equals the direct count.
+
+    ``low`` / ``high``: the smallest and largest value, infinities included, NaN ignored (NaN when all are
+    NaN). ``finite`` excludes NaN and ±inf; ``sky`` counts +inf. The map must not change in place once counted
+    (nothing does: the depth-range transform makes a new array)."""
+
+    __slots__ = ("_depth", "size", "low", "high", "nan", "sky", "neginf", "finite", "_counts", "__weakref__")
+
+    def __init__(self, depth: np.ndarray) -> None:
+        self._depth = weakref.ref(depth)
+        self._counts: dict[tuple[str, float], int] = {}
+        self.size = int(depth.size)
+        flat = depth.reshape(-1)
+        self.low = float(np.fmin.reduce(flat)) if self.size else float("nan")
+        self.high = float(np.fmax.reduce(flat)) if self.size else float("nan")
+        self.nan = self.size - int(np.count_nonzero(depth == depth))  # NaN ≠ NaN
+        self.sky = int(np.count_nonzero(depth == np.inf)) if self.high == np.inf else 0
+        self.neginf = int(np.count_nonzero(depth == -np.inf)) if self.low == -np.inf else 0
+        self.finite = self.size - self.nan - self.sky - self.neginf
+
+    def describes(self, depth: np.ndarray) -> bool:
+        return self._depth() is depth
+
+    def count_below(self, threshold: float) -> int:
+        """Values < ``threshold`` (-inf included, NaN never)."""
+        if not self.low < threshold:
+            return 0
+        return self._count("<", threshold)
+
+    def count_finite_above(self, threshold: float) -> int:
+        """Finite values > ``threshold`` (a finite number; +inf is sky, not counted)."""
+        if not self.high > threshold:
+            return 0
+        return self._count(">", threshold) - self.sky
+
+    def _count(self, op: str, threshold: float) -> int:
+        key = (op, float(threshold))
+        if key not in self._counts:
+            depth = self._depth()
+            if depth is None:
+                raise RuntimeError("the depth map of this census is gone")
+            self._counts[key] = int(np.count_nonzero(depth < threshold if op == "<" else depth > threshold))
+        return self._counts[key]
+
+
+_last_census: DepthCensus | None = None
+
+
+def depth_census(depth: np.ndarray) -> DepthCensus:
+    """The `DepthCensus` of a float depth map; the last one is kept (by a weak reference to its map, so no map
+    outlives its sample), so the validation, the filters and the manifest row of one sample count once."""
+    global _last_census
+    if _last_census is None or not _last_census.describes(depth):
+        _last_census = DepthCensus(depth)
+    return _last_census

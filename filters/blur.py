@@ -25,6 +25,7 @@ import math
 
 import numpy as np
 
+from curate.geometry import percentile
 from filters._image import working_gray
 
 NAME = "blur"
@@ -83,18 +84,18 @@ def depth_edge_sharpness(gray: np.ndarray, depth: np.ndarray) -> tuple[float, in
     jump[:-1, :] |= cv2.absdiff(z[1:, :], z[:-1, :]) > 0.05 * cv2.min(z[1:, :], z[:-1, :])
     kernel = np.ones((7, 7), np.uint8)
     local_range = cv2.subtract(cv2.dilate(gray, kernel), cv2.erode(gray, kernel))
-    edges = (jump > 0) & (local_range > 12)
-    count = int(np.count_nonzero(edges))
+    where = np.flatnonzero((jump > 0) & (local_range > 12))
+    count = int(where.size)
     if count == 0:
         return math.nan, 0
-    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)[edges]
-    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)[edges]
+    gx = cv2.Sobel(gray, cv2.CV_16S, 1, 0, ksize=3).ravel().take(where).astype(np.float32)
+    gy = cv2.Sobel(gray, cv2.CV_16S, 0, 1, ksize=3).ravel().take(where).astype(np.float32)
     # Sobel of uint8 gives integers, so gx² + gy² (< 2²⁴) is exact in float32 and its square root correctly
     # rounded. cv2.magnitude is not: its SIMD square root is approximate and which elements get it depends on
     # where the output buffer happens to lie, so the same image scored differently from run to run (issue 16).
     magnitude = np.sqrt(gx * gx + gy * gy)
-    ratio = magnitude / (8.0 * local_range[edges].astype(np.float32))
-    return float(np.percentile(ratio, 90)), count
+    ratio = magnitude / (8.0 * local_range.ravel().take(where).astype(np.float32))
+    return percentile(ratio, 90), count
 
 
 def score(sample, thresholds: dict) -> dict[str, float]:

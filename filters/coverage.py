@@ -8,7 +8,7 @@ Scores: ``valid_frac``, ``valid_points``, ``sparse`` (1 for lidar). Reason: ``co
 
 from __future__ import annotations
 
-import numpy as np
+from curate.sample import depth_census
 
 NAME = "coverage"
 THRESHOLDS = {"min_valid_frac": 0.05, "min_points_sparse": 50}
@@ -16,7 +16,7 @@ THRESHOLDS = {"min_valid_frac": 0.05, "min_points_sparse": 50}
 
 def score(sample, thresholds: dict) -> dict[str, float]:
     depth = sample.depth
-    points = int(np.count_nonzero(np.isfinite(depth)))
+    points = depth_census(depth).finite
     return {
         "valid_frac": points / depth.size if depth.size else 0.0,
         "valid_points": float(points),

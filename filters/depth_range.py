@@ -18,6 +18,7 @@ import math
 import numpy as np
 
 from curate.geometry import percentiles
+from curate.sample import depth_census
 
 NAME = "depth_range"
 THRESHOLDS = {"range": [0.0, 1.0e6], "mode": "invalidate", "max_p99_ratio": 1.5}
@@ -35,11 +36,10 @@ def score(sample, thresholds: dict) -> dict[str, float]:
     if not probe.size:
         return scores
     median, p99 = percentiles(probe, [50, 99])
-    sky = np.count_nonzero(depth == np.inf)
-    finite = max(int(np.count_nonzero(depth == depth)) - sky, 1)  # NaN ≠ NaN
-    scores.update(median=float(median), p99=float(p99),
-                  below_frac=np.count_nonzero(depth < low) / finite,
-                  above_frac=(np.count_nonzero(depth > high) - sky) / finite)
+    census = depth_census(depth)
+    finite = max(census.finite + census.neginf, 1)  # validated maps have no -inf
+    scores.update(median=float(median), p99=float(p99), below_frac=census.count_below(low) / finite,
+                  above_frac=census.count_finite_above(high) / finite)
     return scores
 
 
@@ -49,9 +49,10 @@ def transform(sample, thresholds: dict):
         return sample
     low, high = thresholds["range"]
     depth = sample.depth
-    outside = (depth < low) | (np.isfinite(depth) & (depth > high))
-    if not outside.any():
+    census = depth_census(depth)
+    if not census.count_below(low) and not census.count_finite_above(high):
         return sample
+    outside = (depth < low) | (np.isfinite(depth) & (depth > high))
     if thresholds["mode"] == "clip":
         fixed = np.where(np.isinf(depth), depth, np.clip(depth, low, high)).astype(np.float32)
     else:

@@ -16,6 +16,7 @@ import numpy as np
 import pyarrow as pa
 
 from curate.geometry import focal_summary, percentiles
+from curate.sample import depth_census
 
 STATUSES = ("kept", "dropped", "error")
 
@@ -60,9 +61,8 @@ def depth_stats(depth: np.ndarray) -> dict[str, float]:
     Fractions are exact; percentiles are estimated from the finite pixels among at most 65536 taken at an
     even stride over the image (deterministic).
     """
-    sky = int(np.count_nonzero(depth == np.inf))
-    finite = int(np.count_nonzero(depth == depth)) - sky  # NaN ≠ NaN
-    stats = {"valid_frac": finite / depth.size, "sky_frac": sky / depth.size}
+    census = depth_census(depth)
+    stats = {"valid_frac": (census.finite + census.neginf) / depth.size, "sky_frac": census.sky / depth.size}
     probe = depth.ravel()[:: max(1, depth.size // PERCENTILE_SAMPLE)]
     probe = probe[np.isfinite(probe)]
     if probe.size:

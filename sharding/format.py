@@ -21,7 +21,16 @@ from typing import IO, Any
 
 import numpy as np
 
-from curate.codecs import decode_depth_exr, decode_json, decode_rgb, encode_depth_exr, encode_json, encode_rgb
+from curate.codecs import (
+    ZIP_LEVEL,
+    decode_depth_exr,
+    decode_json,
+    decode_rgb,
+    encode_depth_exr,
+    encode_json,
+    encode_rgb,
+)
+from curate.geometry import shrink_area
 from curate.sample import Sample
 
 EXTENSIONS = ("rgb.jpg", "rgb.png", "depth.exr", "meta.json")
@@ -40,6 +49,7 @@ def encode_sample(
     rgb_format: str = "jpg",
     jpeg_quality: int = 95,
     depth_precision: str = "half",
+    depth_zip_level: int = ZIP_LEVEL,
     extra_meta: dict[str, Any] | None = None,
 ) -> list[tuple[str, bytes]]:
     """(member name, bytes) of one sample, in the format's order."""
@@ -61,7 +71,7 @@ def encode_sample(
     }
     return [
         (f"{sample.key}.rgb.{rgb_format}", encode_rgb(sample.rgb, rgb_format, jpeg_quality)),
-        (f"{sample.key}.depth.exr", encode_depth_exr(sample.depth, depth_precision)),
+        (f"{sample.key}.depth.exr", encode_depth_exr(sample.depth, depth_precision, level=depth_zip_level)),
         (f"{sample.key}.meta.json", encode_json(meta)),
     ]
 
@@ -143,12 +153,9 @@ def iter_shard_members(fileobj: IO[bytes], shard: str = "?") -> Iterator[tuple[s
 
 
 def encode_thumbnail(sample: Sample, long_side: int = THUMB_LONG_SIDE) -> list[tuple[str, bytes]]:
-    """A small JPEG of the sample's image (long side ``long_side``), as the one member of a thumbnail tar."""
-    import cv2
-
-    h, w = sample.rgb.shape[:2]
-    scale = min(1.0, long_side / max(h, w))
-    small = cv2.resize(sample.rgb, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
+    """A small JPEG of the sample's image (long side ``long_side``, area-averaged), as the one member of a
+    thumbnail tar."""
+    small = shrink_area(sample.rgb, long_side)
     return [(f"{sample.key}.{THUMB_EXTENSION}", encode_rgb(small, "jpg", 85))]
 
 

@@ -117,3 +117,76 @@ def test_half_conversion_gives_numpys_bits_for_every_number_and_reads_back_every
     back = codecs.from_half(every_half)
     assert back.dtype == np.float32
     assert np.array_equal(back, every_half.astype(np.float32), equal_nan=True)
+
+
+# The OpenEXR library is the judge of the depth files: our writer (`write_zip_exr`) must give the file the library
+# writes (openexr.com "OpenEXR File Layout"; AcademySoftwareFoundation/openexr src/lib/OpenEXRCore/internal_zip.c
+# `internal_zip_deconstruct_bytes` and `apply_zip_impl`), and the library must read back every bit.
+depth_bits = hnp.arrays(np.float32, hnp.array_shapes(min_dims=2, max_dims=2, min_side=1, max_side=40),
+                        elements=st.floats(0, 6e4, width=32) | st.sampled_from([np.nan, np.inf, 0.0]))
+
+
+def _library_exr(pixels: np.ndarray) -> bytes:
+    import io
+
+    import OpenEXR
+
+    buf = io.BytesIO()
+    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, {"Z": pixels}).write(buf)
+    return buf.getvalue()
+
+
+def _library_read(data: bytes) -> np.ndarray:
+    import io
+
+    import OpenEXR
+
+    f = OpenEXR.File(io.BytesIO(data), separate_channels=True)
+    assert f.header()["compression"] == OpenEXR.ZIP_COMPRESSION
+    return f.channels()["Z"].pixels
+
+
+@settings(max_examples=60, deadline=None)
+@given(depth_bits, st.sampled_from([np.float16, np.float32]))
+def test_our_zip_exr_at_level_4_is_the_openexr_librarys_file_byte_for_byte(depth, dtype):
+    pixels = depth.astype(dtype)
+    assert codecs.write_zip_exr(pixels, level=4) == _library_exr(pixels)
+
+
+def test_a_smooth_full_size_map_is_the_librarys_file_at_level_4_and_reads_back_at_every_level():
+    rows = np.cumsum(np.random.default_rng(0).uniform(0, 0.05, (480, 640)), axis=1).astype(np.float32)
+    rows[:40] = np.inf
+    rows[100:110, 200:300] = np.nan
+    for dtype in (np.float16, np.float32):
+        pixels = rows.astype(dtype)
+        assert codecs.write_zip_exr(pixels, level=4) == _library_exr(pixels)
+        for level in (1, 6, 12):
+            assert np.array_equal(_library_read(codecs.write_zip_exr(pixels, level=level)).view(np.uint8),
+                                  pixels.view(np.uint8))
+
+
+def test_chunks_that_deflate_cannot_shrink_are_stored_raw_and_read_back():
+    import struct
+
+    noise = np.random.default_rng(1).integers(0, 0x7BFF, (33, 50), dtype=np.uint16).view(np.float16)  # finite halves
+    data = codecs.write_zip_exr(noise)
+    start = data.index(b"scanlineimage") + len(b"scanlineimage") + 1  # the header's end, then the offset table
+    offsets = struct.unpack("<3Q", data[start:start + 24])
+    sizes = [struct.unpack("<ii", data[o:o + 8])[1] for o in offsets]
+    assert sizes == [16 * 50 * 2, 16 * 50 * 2, 50 * 2]  # raw: the library takes "as large as raw" as uncompressed
+    assert np.array_equal(_library_read(data).view(np.uint16), noise.view(np.uint16))
+
+
+def test_depth_exr_level_is_a_size_speed_choice_with_the_same_decoded_values():
+    depth = np.cumsum(np.random.default_rng(2).uniform(0, 0.05, (64, 96)), axis=1).astype(np.float32)
+    blobs = {level: codecs.encode_depth_exr(depth, level=level) for level in (1, 4, 9)}
+    assert len(blobs[9]) <= len(blobs[4]) <= len(blobs[1])
+    assert all(np.array_equal(codecs.decode_depth_exr(b), codecs.from_half(codecs.to_half(depth)))
+               for b in blobs.values())
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 3), (2, 2), (4,), (3, 1, 1)])
+def test_half_conversion_keeps_the_shape_of_tiny_arrays(shape):
+    values = np.arange(1, 1 + int(np.prod(shape)), dtype=np.float32).reshape(shape)
+    assert codecs.to_half(values).shape == shape and codecs.from_half(values.astype(np.float16)).shape == shape
+    assert np.array_equal(codecs.to_half(values), values.astype(np.float16))

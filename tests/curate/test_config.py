@@ -29,6 +29,7 @@ def test_set_parses_lists_bools_and_numbers():
     (["shard.max_bytes=0"], "must be positive"),
     (["source.metric=maybe"], "expected bool"),
     (["synthetic.seed"], "expected key=value"),
+    (["shard.depth_zip_level=13"], "shard.depth_zip_level must be in 1…12"),
 ])
 def test_bad_keys_and_values_name_the_key_and_what_is_allowed(sets, words):
     with pytest.raises(ConfigError, match=words):

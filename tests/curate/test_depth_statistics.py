@@ -7,7 +7,7 @@ from hypothesis.extra.numpy import arrays
 
 import filters
 from curate.config import resolve
-from curate.geometry import percentiles
+from curate.geometry import percentile, percentiles
 
 finite32 = st.floats(-1e6, 1e6, width=32, allow_nan=False)
 
@@ -16,6 +16,11 @@ finite32 = st.floats(-1e6, 1e6, width=32, allow_nan=False)
        st.lists(st.floats(0, 100, allow_nan=False), min_size=1, max_size=4))
 def test_percentiles_equal_numpys_to_the_bit(values, q):
     assert percentiles(values, q) == np.percentile(values, q).tolist()
+
+
+@given(arrays(np.float32, st.integers(1, 400), elements=finite32), st.floats(0, 100, allow_nan=False))
+def test_one_percentile_equals_numpys_to_the_bit_in_the_values_dtype(values, q):
+    assert percentile(values, q) == float(np.percentile(values, q))
 
 
 def test_percentiles_of_ties_and_of_one_value():

@@ -186,3 +186,31 @@ def test_undistorting_an_image_puts_a_distorted_dot_at_its_pinhole_place():
     rows, cols = np.nonzero(undistorted == 1.0)
     pu, pv, _ = g.project_points(point, k_new)
     assert abs(cols.mean() - pu[0]) < 1.5 and abs(rows.mean() - pv[0]) < 1.5
+
+
+def _one_area_resize(image, long_side):
+    import cv2
+
+    h, w = image.shape[:2]
+    scale = long_side / max(h, w)
+    return cv2.resize(image, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
+
+
+def test_shrinking_by_one_exact_halving_is_opencvs_area_resize_pixel_for_pixel():
+    rng = np.random.default_rng(0)
+    for shape, long_side in (((480, 640), 320), ((480, 640, 3), 320), ((240, 320, 3), 160), ((96, 128), 64)):
+        image = rng.integers(0, 256, shape, dtype=np.uint8)
+        assert np.array_equal(g.shrink_area(image, long_side), _one_area_resize(image, long_side))
+
+
+def test_shrinking_far_keeps_the_size_and_stays_within_a_level_of_the_area_resize_on_average():
+    from adapters import synthetic
+
+    options = {**synthetic.OPTIONS, "resolutions": ["1920x1280"], "frames_per_scene": 1, "scenes": 2}
+    for sample in (s for u in synthetic.list_units("", options) for s in synthetic.read_unit("", u, options)):
+        for long_side in (320, 160):
+            small, reference = g.shrink_area(sample.rgb, long_side), _one_area_resize(sample.rgb, long_side)
+            assert small.shape == reference.shape
+            assert np.abs(small.astype(int) - reference).mean() < 1.5
+    image = np.zeros((10, 12, 3), np.uint8)
+    assert g.shrink_area(image, 64) is image  # never enlarged

@@ -58,3 +58,44 @@ def test_bad_key_characters_are_refused(key):
 def test_a_zero_size_image_is_refused_with_a_reason():
     with pytest.raises(SampleError, match="rgb: shape must be H×W×3"):
         make(rgb=np.zeros((0, 6, 3), np.uint8), depth=np.zeros((0, 6), np.float32)).validate()
+
+
+# ------------------------------------------------------------------------------------- the depth census
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+from hypothesis.extra import numpy as hnp  # noqa: E402
+
+from curate.sample import DepthCensus, depth_census  # noqa: E402
+
+any_depth = hnp.arrays(np.float32, hnp.array_shapes(min_dims=2, max_dims=2, min_side=1, max_side=30),
+                       elements=st.floats(-5, 5, width=32) | st.sampled_from([np.nan, np.inf, -np.inf, 0.0, 1e6]))
+
+
+@settings(max_examples=200, deadline=None)
+@given(any_depth, st.floats(-6, 6, width=32) | st.sampled_from([0.0, 1e6, 65504.0]))
+def test_the_census_answers_what_direct_counts_answer(depth, threshold):
+    census = DepthCensus(depth)
+    assert census.size == depth.size
+    assert census.nan == np.count_nonzero(np.isnan(depth))
+    assert census.sky == np.count_nonzero(depth == np.inf)
+    assert census.neginf == np.count_nonzero(depth == -np.inf)
+    assert census.finite == np.count_nonzero(np.isfinite(depth))
+    assert census.count_below(threshold) == np.count_nonzero(depth < threshold)
+    assert census.count_finite_above(threshold) == np.count_nonzero(np.isfinite(depth) & (depth > threshold))
+    assert (census.high > 0) == bool(np.any(depth > 0))
+
+
+def test_the_census_is_kept_for_its_map_only_and_never_keeps_the_map_alive():
+    import gc
+    import weakref
+
+    depth = np.ones((8, 8), np.float32)
+    assert depth_census(depth) is depth_census(depth)
+    other = depth.copy()
+    other[0, 0] = np.nan
+    assert depth_census(other).nan == 1 and depth_census(depth).nan == 0
+    gone = weakref.ref(depth)
+    del depth
+    gc.collect()
+    assert gone() is None  # the kept census holds its map by a weak reference
