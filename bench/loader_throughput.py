@@ -8,7 +8,8 @@ curated again from the folder format into ``--shards`` shards (so building it co
 response and counts requests and bytes; the Stream reads it through its shard cache (a fresh directory per
 round), plain webdataset streams each shard with one ``curl`` GET (the usual ``pipe:`` way).
 
-Printed, each with its target and PASS/FAIL: local Stream ÷ decode floor (≥ 0.9); the crc32 check's cost
+Printed, each with its target and PASS/FAIL: local Stream ÷ decode floor (≥ 0.9; beside it the floor with the
+crop, and the Stream without the crop, which split the loader's own cost from the crop's); the crc32 check's cost
 (checked ÷ unchecked ≥ 0.95); Stream from S3 ÷ its own local rate (≥ 0.9), in one process and with 2 DataLoader
 workers; bytes read ÷ bytes needed per epoch (≤ 1.05); TorchStream ÷ plain webdataset, 2 workers each, locally
 (≥ 1.0); catalogue requests per run (constant: ≤ 4); over ``--handle-shards`` (64) shards: open shard handles ≤
@@ -150,6 +151,16 @@ def decode_floor(run_dir: str) -> tuple[int, float]:
     return len(blobs), time.perf_counter() - started
 
 
+def decode_crop_floor(run_dir: str) -> tuple[int, float]:
+    """The decode floor plus the loaders' crop (the least work that gives their output)."""
+    urls = [f"{run_dir}/shards/{n}" for n in shard_names(run_dir)]
+    items = list(wds.WebDataset(urls, shardshuffle=False, empty_check=False))
+    started = time.perf_counter()
+    for position, item in enumerate(items):
+        decode_and_crop(item, position)
+    return len(items), time.perf_counter() - started
+
+
 def webdataset_one(urls: list[str]) -> tuple[int, float]:
     started = time.perf_counter()
     n = sum(1 for position, item in enumerate(wds.WebDataset(urls, shardshuffle=False, empty_check=False))
@@ -195,8 +206,8 @@ def crc32_seconds(run_dir: str) -> float:
     return min(passes)
 
 
-def stream_one(runs: list[str], **options) -> tuple[int, float]:
-    stream = Stream(runs, augment=AUGMENT, seed=0, **options)  # the catalogue is read once per job: not timed
+def stream_one(runs: list[str], augment: Augment | None = AUGMENT, **options) -> tuple[int, float]:
+    stream = Stream(runs, augment=augment, seed=0, **options)  # the catalogue is read once per job: not timed
     started = time.perf_counter()
     n = sum(1 for _ in stream)
     elapsed = time.perf_counter() - started
@@ -313,8 +324,10 @@ def loaders(run_dir: str, work: str, store, memory: str, block_bytes: int) -> di
     local_urls = [f"{run_dir}/shards/{n}" for n in shard_names(run_dir)]
     measures = {
         "floor": lambda: decode_floor(run_dir),
+        "crop floor": lambda: decode_crop_floor(run_dir),
         "wds": lambda: webdataset_one(local_urls),
         "stream": lambda: stream_one([run_dir], block_bytes=block_bytes),
+        "stream decode": lambda: stream_one([run_dir], augment=None, block_bytes=block_bytes),
         "unchecked": lambda: stream_one([run_dir], verify=False, block_bytes=block_bytes),
         "wds2": lambda: webdataset_workers(local_urls),
         "torch2": lambda: torch_stream_workers([run_dir], block_bytes=block_bytes),
@@ -366,6 +379,12 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
     print(f"  plain webdataset + decode + crop    {rate('wds'):7.1f}   ({ratio('wds', 'floor'):.2f} of floor)")
     print(f"  Stream (crc32 checked) + crop       {rate('stream'):7.1f}   ({ratio('stream', 'floor'):.2f} of floor) "
           f"{verdict(ratio('stream', 'floor'), 0.9)}")
+    crop_cost = 1 - ratio("crop floor", "floor")
+    print(f"  decode + the same crop, in memory   {rate('crop floor'):7.1f}   (the crop costs {crop_cost:.0%} of the "
+          f"floor); Stream + crop ÷ it {ratio('stream', 'crop floor'):.2f}, webdataset ÷ it "
+          f"{ratio('wds', 'crop floor'):.2f}")
+    print(f"  Stream without the crop             {rate('stream decode'):7.1f}   "
+          f"({ratio('stream decode', 'floor'):.2f} of the decode floor: the loader's own cost)")
     print(f"  Stream, crc32 not checked           {rate('unchecked'):7.1f}   checked ÷ unchecked "
           f"{ratio('stream', 'unchecked'):.3f} {verdict(ratio('stream', 'unchecked'), 0.95)}")
     share = crc32_seconds(run_dir) * statistics.median(cpu_rates["stream"]) / len(Stream([run_dir]).catalogue)

@@ -287,8 +287,7 @@ def _process(item: Any, unit: str, ctx: _Context) -> dict:
 
 def _has_depth(depth: np.ndarray) -> bool:
     """Some pixel is a positive depth or sky (an all-zero or all-unknown map says nothing)."""
-    census = depth_census(depth)
-    return census.high > 0  # +inf (sky) included; NaN (all unknown) compares false
+    return depth_census(depth).high > 0  # the largest value, NaN ignored: +inf (sky) counts, all-NaN is NaN
 
 
 def _process_item(item: Any, unit: str, ctx: _Context) -> dict:

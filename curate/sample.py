@@ -183,7 +183,7 @@ class DepthCensus:
     NaN). ``finite`` excludes NaN and ±inf; ``sky`` counts +inf. The map must not change in place once counted
     (nothing does: the depth-range transform makes a new array)."""
 
-    __slots__ = ("_depth", "size", "low", "high", "nan", "sky", "neginf", "finite", "_counts", "__weakref__")
+    __slots__ = ("_depth", "size", "low", "high", "nan", "sky", "neginf", "finite", "_counts")
 
     def __init__(self, depth: np.ndarray) -> None:
         self._depth = weakref.ref(depth)
