@@ -23,7 +23,7 @@ HALF_MAX = 65504.0
 DEPTH_PRECISIONS = ("half", "float32")
 RGB_FORMATS = ("jpg", "png")
 # The depth EXR's deflate level (libdeflate, 1–12; ``shard.depth_zip_level``). Level 4 is what the OpenEXR library
-# writes, byte for byte; level 1 encodes in about 0.8× its time for 2 % more bytes on sensor depth (NYUv2,
+# writes, byte for byte; level 1 encodes in about 0.7× its time for 2 % more bytes on sensor depth (NYUv2,
 # Taskonomy) and 18 % on smooth synthetic renders (bench/depth_codecs.py).
 ZIP_LEVEL = 1
 
