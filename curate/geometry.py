@@ -303,9 +303,10 @@ def percentiles(values: np.ndarray, q: list[float] | tuple[float, ...]) -> list[
     ``_get_indexes``, ``_lerp``), instead of numpy's selection (which costs as much again on sorted input). NaN
     in the values goes to numpy itself."""
     ordered = np.sort(np.asarray(values).ravel())
-    if not ordered.size or np.isnan(ordered[-1]):
-        return [float(v) for v in np.percentile(ordered, q)]
-    virtual = (ordered.size - 1) * np.true_divide(np.asarray(q, dtype=np.float64), 100)
+    fractions = np.true_divide(np.asarray(q, dtype=np.float64), 100)
+    if not ordered.size or np.isnan(ordered[-1]) or not np.all((fractions >= 0) & (fractions <= 1)):
+        return [float(v) for v in np.percentile(ordered, q)]  # numpy's own answer, or its error
+    virtual = (ordered.size - 1) * fractions
     previous = np.floor(virtual)
     following = previous + 1
     last = virtual >= ordered.size - 1
@@ -324,8 +325,8 @@ def percentile(values: np.ndarray, q: float) -> float:
     computes it; numpy interpolates a scalar ``q`` in the values' own dtype (its ``weak_q``: float32 values give
     a float32 result), a list in float64."""
     ordered = np.sort(np.asarray(values).ravel())
-    if not ordered.size or np.isnan(ordered[-1]):
-        return float(np.percentile(ordered, q))
+    if not ordered.size or np.isnan(ordered[-1]) or not 0 <= q <= 100:
+        return float(np.percentile(ordered, q))  # numpy's own answer, or its error
     virtual = (ordered.size - 1) * np.true_divide(q, 100)
     if virtual >= ordered.size - 1:
         return float(ordered[-1])
