@@ -80,9 +80,10 @@ def read_image_file(path: str) -> np.ndarray:
 
 
 def encode_depth_exr(depth: np.ndarray, precision: str = "half", channel: str = "Z",
-                     level: int = ZIP_LEVEL) -> bytes:
+                     level: int = ZIP_LEVEL, extremes: tuple[float, float] | None = None) -> bytes:
     """H×W depth → single-channel OpenEXR bytes (``Z`` unless told, ZIP at deflate ``level``). NaN and +inf are
-    kept exactly.
+    kept exactly. ``extremes``: the map's smallest and largest value, NaN ignored, when the caller has them
+    (`curate.sample.DepthCensus` ``low``, ``high``), so the half-range check need not take them again.
 
     Written by `write_zip_exr`, not by the OpenEXR library's writer (the same libdeflate, at level 4, behind a
     binding that costs about a millisecond a 640×480 frame): any OpenEXR reader reads it, to the same pixel bits.
@@ -93,7 +94,7 @@ def encode_depth_exr(depth: np.ndarray, precision: str = "half", channel: str = 
         raise CodecError(f"depth must be a non-empty H×W array, got shape {depth.shape}")
     depth = np.ascontiguousarray(depth, dtype=np.float32)
     if precision == "half":
-        _check_half_range(depth)
+        _check_half_range(depth, extremes)
         return write_zip_exr(to_half(depth), channel, level)
     return write_zip_exr(depth, channel, level)
 
@@ -212,12 +213,14 @@ def _convert_with_opencv(values: np.ndarray, cv_type: int, dtype: type) -> np.nd
     return cv2.multiply(matrix, 1.0, dtype=cv_type).reshape(values.shape)
 
 
-def _check_half_range(depth: np.ndarray) -> None:
-    """`CodecError` if a finite value's magnitude exceeds `HALF_MAX`. The NaN-ignoring extremes settle it for
-    most maps (two reductions, a fifth of a compare-and-count pass each); with sky (+inf) present, or beyond the
-    range, it counts."""
-    flat = depth.reshape(-1)
-    low, high = np.fmin.reduce(flat), np.fmax.reduce(flat)
+def _check_half_range(depth: np.ndarray, extremes: tuple[float, float] | None = None) -> None:
+    """`CodecError` if a finite value's magnitude exceeds `HALF_MAX`. The NaN-ignoring extremes (given, or two
+    reductions, a fifth of a compare-and-count pass each) settle it for most maps; with sky (+inf) present, or
+    beyond the range, it counts."""
+    if extremes is None:
+        flat = depth.reshape(-1)
+        extremes = (np.fmin.reduce(flat), np.fmax.reduce(flat))
+    low, high = extremes
     if -HALF_MAX <= low and high <= HALF_MAX:
         return
     outside = np.count_nonzero(depth > HALF_MAX) + (np.count_nonzero(depth < -HALF_MAX) if low < -HALF_MAX else 0)

@@ -116,9 +116,10 @@ def _check_depth(depth: Any, image_shape: tuple[int, int], fail) -> None:
         fail("depth", f"dtype must be float32, got {depth.dtype}")
     if depth.shape != tuple(image_shape):
         fail("depth", f"shape {depth.shape} does not match rgb {tuple(image_shape)}")
-    negative = depth_census(depth).count_below(0.0)  # NaN compares false, -inf is counted
+    census = depth_census(depth)
+    negative = census.count_below(0.0)  # NaN compares false, -inf is counted
     if negative:
-        if np.isneginf(depth).any():
+        if census.neginf:
             fail("depth", "-inf is not allowed (NaN = unknown, +inf = sky)")
         fail("depth", f"{negative} negative values (depth is planar z ≥ 0)")
 

@@ -31,7 +31,7 @@ from curate.codecs import (
     encode_rgb,
 )
 from curate.geometry import shrink_area
-from curate.sample import Sample
+from curate.sample import Sample, depth_census
 
 EXTENSIONS = ("rgb.jpg", "rgb.png", "depth.exr", "meta.json")
 THUMB_EXTENSION = "thumb.jpg"  # the run's thumbnail tars (RUN/thumbs), for reports: one member per sample
@@ -69,9 +69,11 @@ def encode_sample(
         "depth_precision": depth_precision,
         **(extra_meta or {}),
     }
+    census = depth_census(sample.depth)  # the spine's own, already taken: the half-range check reuses its extremes
     return [
         (f"{sample.key}.rgb.{rgb_format}", encode_rgb(sample.rgb, rgb_format, jpeg_quality)),
-        (f"{sample.key}.depth.exr", encode_depth_exr(sample.depth, depth_precision, level=depth_zip_level)),
+        (f"{sample.key}.depth.exr", encode_depth_exr(sample.depth, depth_precision, level=depth_zip_level,
+                                                        extremes=(census.low, census.high))),
         (f"{sample.key}.meta.json", encode_json(meta)),
     ]
 
