@@ -8,14 +8,17 @@ curated again from the folder format into ``--shards`` shards (so building it co
 response and counts requests and bytes; the Stream reads it through its shard cache (a fresh directory per
 round), plain webdataset streams each shard with one ``curl`` GET (the usual ``pipe:`` way).
 
-Printed, each with its target and PASS/FAIL: local Stream ÷ decode floor (≥ 0.9; beside it the floor with the
-crop, and the Stream without the crop, which split the loader's own cost from the crop's); the crc32 check's cost
-(checked ÷ unchecked ≥ 0.95); Stream from S3 ÷ its own local rate (≥ 0.9), in one process and with 2 DataLoader
-workers; bytes read ÷ bytes needed per epoch (≤ 1.05); TorchStream ÷ plain webdataset, 2 workers each, locally
-(≥ 1.0); catalogue requests per run (constant: ≤ 4); over ``--handle-shards`` (64) shards: open shard handles ≤
-``max_open`` and the cache never above ``cache_bytes``. Also printed: requests per sample, webdataset's figures,
-peak RSS per DataLoader worker, and the order's locality (neighbouring samples from one scene, scenes per batch)
-for several ``block_bytes`` (in shards' worth) against the full shuffle.
+Printed, each with its target and PASS/FAIL: local Stream ÷ decode floor (≥ 0.9), and the same target like for
+like: the Stream with the crop ÷ the floor with the crop, and the Stream without the crop ÷ the floor (which split
+the loader's own cost from the crop's; on some machines the crop alone is a quarter of the floor); the crc32
+check's cost (checked ÷ unchecked ≥ 0.95); Stream from S3 ÷ its own local rate (≥ 0.9), in one process and with 2
+DataLoader workers; bytes read ÷ bytes needed per epoch (≤ 1.05); TorchStream ÷ plain webdataset, 2 workers each,
+locally (≥ 1.0); catalogue requests per run (constant: ≤ 4); over ``--handle-shards`` (64) shards: open shard
+handles ≤ ``max_open`` and the cache never above ``cache_bytes``. Also printed: requests per sample, webdataset's
+figures, how long 2 workers take to their first batch locally and on S3 and the S3 ÷ local rate after it (an
+epoch here is seconds long, so the start weighs as it never does at 10 M samples), peak RSS per DataLoader worker,
+and the order's locality (neighbouring samples from one scene, scenes per batch) for several ``block_bytes`` (in
+shards' worth) against the full shuffle.
 
 Mosaic Streaming and LitData are not run: ``pip install mosaicml-streaming`` would downgrade the shared
 environment's numpy (2.4 → 2.1), and LitData pulls torchvision, which this project does not install.
@@ -178,9 +181,27 @@ def webdataset_workers(urls: list[str], workers: int = 2) -> tuple[int, float]:
     dataset = wds.WebDataset(urls, shardshuffle=False, empty_check=False, workersplitter=wds.split_by_worker,
                              nodesplitter=None).map(_wds_sample)
     loader = torch.utils.data.DataLoader(dataset, batch_size=BATCH, num_workers=workers, prefetch_factor=4)
-    started = time.perf_counter()
-    n = sum(len(batch["rgb"]) for batch in loader)
-    return n, time.perf_counter() - started
+    return _timed_epoch(loader, "rgb", f"webdataset {'S3' if urls[0].startswith('pipe:') else 'local'}")
+
+
+FIRST_BATCH: dict[str, list[float]] = {}  # loader → seconds from the DataLoader's start to its first batch, per epoch
+STEADY: dict[str, list[float]] = {}  # loader → samples/s after its first batch, per epoch
+
+
+def _timed_epoch(loader, field: str, name: str) -> tuple[int, float]:
+    """(samples, seconds) of one epoch, noting when its first batch came (the workers' start-up and first fetches)
+    and the rate after it."""
+    started, n, first, after = time.perf_counter(), 0, 0.0, 0
+    for batch in loader:
+        if not n:
+            first = time.perf_counter()
+            FIRST_BATCH.setdefault(name, []).append(first - started)
+        else:
+            after += len(batch[field])
+        n += len(batch[field])
+    ended = time.perf_counter()
+    STEADY.setdefault(name, []).append(after / max(ended - first, 1e-9))
+    return n, ended - started
 
 
 STALLS: list[dict] = []  # per Stream epoch: how often and how long the decode loop waited for a fetch
@@ -252,9 +273,8 @@ def torch_stream_workers(runs: list[str], memory: str | None = None, workers: in
     stream = Stream(runs, augment=AUGMENT, seed=0, batch_size=BATCH, **options)
     dataset = _Measured(stream, memory or tempfile.mkdtemp())
     loader = torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=workers, prefetch_factor=4)
-    started = time.perf_counter()
-    n = sum(len(batch["key"]) for batch in loader)
-    return n, time.perf_counter() - started
+    where = "S3" if any(r.startswith("s3://") for r in runs) else "local"
+    return _timed_epoch(loader, "key", f"TorchStream {where}")
 
 
 # ------------------------------------------------------------------------------------------------ reporting
@@ -381,10 +401,11 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
           f"{verdict(ratio('stream', 'floor'), 0.9)}")
     crop_cost = 1 - ratio("crop floor", "floor")
     print(f"  decode + the same crop, in memory   {rate('crop floor'):7.1f}   (the crop costs {crop_cost:.0%} of the "
-          f"floor); Stream + crop ÷ it {ratio('stream', 'crop floor'):.2f}, webdataset ÷ it "
-          f"{ratio('wds', 'crop floor'):.2f}")
+          f"floor); Stream + crop ÷ it {ratio('stream', 'crop floor'):.2f} "
+          f"{verdict(ratio('stream', 'crop floor'), 0.9)}, webdataset ÷ it {ratio('wds', 'crop floor'):.2f}")
     print(f"  Stream without the crop             {rate('stream decode'):7.1f}   "
-          f"({ratio('stream decode', 'floor'):.2f} of the decode floor: the loader's own cost)")
+          f"({ratio('stream decode', 'floor'):.2f} of the decode floor: the loader's own cost) "
+          f"{verdict(ratio('stream decode', 'floor'), 0.9)}")
     print(f"  Stream, crc32 not checked           {rate('unchecked'):7.1f}   checked ÷ unchecked "
           f"{ratio('stream', 'unchecked'):.3f} {verdict(ratio('stream', 'unchecked'), 0.95)}")
     share = crc32_seconds(run_dir) * statistics.median(cpu_rates["stream"]) / len(Stream([run_dir]).catalogue)
@@ -438,6 +459,15 @@ def report_s3(run_dir: str, args, store, rates, traffic, ratio, memory: str) -> 
     print(f"  bytes read ÷ needed, Stream one process: {read['stream']:.3f} {verdict(read['stream'], 1.05, False)}; "
           f"2 workers: {read['torch2']:.3f} {verdict(read['torch2'], 1.05, False)}")
     print(f"  catalogue requests per run: {catalogue_requests} {verdict(catalogue_requests, 4, False)}")
+    first = {name: statistics.median(times) for name, times in FIRST_BATCH.items()}
+    print(f"  first batch after (2 workers: fork, filesystems, first fetches; medians): TorchStream "
+          f"{first['TorchStream local']:.2f} s local, {first['TorchStream S3']:.2f} s S3; webdataset "
+          f"{first['webdataset local']:.2f} s local, {first['webdataset S3']:.2f} s S3 (an epoch "
+          f"here is {len(Stream([run_dir], decode=False).catalogue)} samples: at 10 M samples the start is nothing)")
+    steady = {name: statistics.median(x / y for x, y in zip(STEADY[f"{name} S3"], STEADY[f"{name} local"], strict=True))
+              for name in ("TorchStream", "webdataset")}
+    print(f"  after the first batch, S3 ÷ local, 2 workers: TorchStream {steady['TorchStream']:.2f}, webdataset "
+          f"{steady['webdataset']:.2f} (the rate a long epoch keeps; not the target's measure)")
     waits = statistics.median(s["waits"] for s in STALLS)
     print(f"  Stream, one process: the decode loop waited for a fetch {waits:g} time(s) per epoch, "
           f"{statistics.median(s['wait_ms'] for s in STALLS):g} ms in all (median)")

@@ -56,10 +56,21 @@ def decode_rgb(data: bytes) -> np.ndarray:
     import cv2
 
     rgb_flag = getattr(cv2, "IMREAD_COLOR_RGB", None)  # OpenCV ≥ 4.11 decodes straight to RGB (same pixels)
-    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR if rgb_flag is None else rgb_flag)
+    arr = _imdecode(data, cv2.IMREAD_COLOR if rgb_flag is None else rgb_flag)
     if arr is None:
         raise CodecError(f"not a decodable JPEG/PNG image ({len(data)} bytes)")
     return arr if rgb_flag is not None else cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
+
+
+def _imdecode(data: bytes, flags: int) -> np.ndarray | None:
+    """``cv2.imdecode``, its refusals as `CodecError`: OpenCV raises (rather than returning None) for a header
+    that claims more than ``CV_IO_MAX_IMAGE_PIXELS`` (2³⁰) pixels, which a 60-byte PNG can."""
+    import cv2
+
+    try:
+        return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error as exc:
+        raise CodecError(f"not a decodable image ({len(data)} bytes): {str(exc).strip().splitlines()[-1]}") from exc
 
 
 def read_image_file(path: str) -> np.ndarray:
@@ -68,7 +79,10 @@ def read_image_file(path: str) -> np.ndarray:
 
     with open(path, "rb") as f:
         data = f.read()
-    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    try:
+        arr = _imdecode(data, cv2.IMREAD_UNCHANGED)
+    except CodecError as exc:
+        raise CodecError(f"{path}: {exc}") from exc
     if arr is None:
         raise CodecError(f"{path}: not a decodable image ({len(data)} bytes)")
     if arr.ndim == 3 and arr.shape[2] >= 3:
@@ -349,6 +363,8 @@ def decode_json(data: bytes) -> Any:
         return json.loads(data)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise CodecError(f"not valid JSON: {exc}") from exc
+    except RecursionError as exc:  # "[[[[…": the parser recurses per level
+        raise CodecError("JSON nested too deeply to read") from exc
 
 
 def load_npy(path: str) -> np.ndarray:

@@ -90,12 +90,52 @@ def run_root(run: str) -> str:
 
 def filesystem(url: str, storage_options: dict | None = None, private: bool = False):
     """(fsspec filesystem, path on it) of a URL: call it in the process that will use the filesystem.
-    ``private``: a new instance, not fsspec's shared one, so it is closed when dropped."""
+    ``private``: a new instance, not fsspec's shared one, so it is closed when dropped. On ``s3://`` the
+    filesystem gets this process's `s3_session` unless the options name a session or a profile."""
     import fsspec
 
     options = {**(storage_options or {}), **({"skip_instance_cache": True} if private else {})}
+    if url.startswith(("s3://", "s3a://")) and not {"session", "profile"} & options.keys():
+        options["session"] = s3_session()
+        if options["session"] is None:
+            del options["session"]
     fs, path = fsspec.core.url_to_fs(url, **options)
     return fs, path.rstrip("/")
+
+
+_s3_sessions: dict[int, object] = {}  # process id → its aiobotocore session
+_s3_models = None  # botocore's data loader, holding the service models it has parsed
+
+
+def s3_session():
+    """This process's aiobotocore session for s3fs, whose botocore data loader is shared with the process it was
+    forked from.
+
+    A new S3 client parses botocore's JSON service models (S3's API, endpoint rules, partitions) unless its
+    session's loader has them already, and s3fs makes a new session in every process. A DataLoader worker is
+    forked anew each epoch and makes its own filesystem, so each worker parsed them again: about 0.15 s of CPU
+    per worker per epoch on 2 cores, a third of a worker's time to its first batch on S3. The loader here is made
+    once, filled by the first client (in the parent, by the catalogue's load), and every session made later, in
+    this process or a forked one, is given it; only the parsed models are shared. Each process still makes its
+    own session and client, and its own connections and event loop (s3fs refuses an inherited instance). The
+    loader's caches are plain dictionaries that botocore only adds to. None without s3fs's aiobotocore (fsspec
+    then says what to install)."""
+    try:
+        from aiobotocore.session import AioSession
+    except ImportError:
+        return None
+
+    global _s3_models
+    pid = os.getpid()
+    if pid not in _s3_sessions:
+        session = AioSession()
+        if _s3_models is None:
+            _s3_models = session.get_component("data_loader")
+        else:
+            session.register_component("data_loader", _s3_models)
+        _s3_sessions.clear()  # a forked process keeps nothing of its parent's session
+        _s3_sessions[pid] = session
+    return _s3_sessions[pid]
 
 
 # ------------------------------------------------------------------------------------------------- writing

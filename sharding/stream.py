@@ -65,6 +65,7 @@ GROUPINGS = ("run", "source", "focal")
 ON_ERROR = ("skip", "raise")
 _DRAW_BLOCK = 4096
 _LOOKAHEAD_SAMPLES = 16384
+_PLAN_SAMPLES = 64  # positions whose rows one planning pass finds (see `_Lookahead`)
 __all__ = ["Catalogue", "CatalogueError", "Schedule", "Stream", "StreamError", "StreamOptions", "load_catalogue"]
 
 
@@ -313,15 +314,30 @@ class _Lookahead:
 
     def _fill(self) -> None:
         while not self.queue or (len(self.live) < self.window and self.queued < _LOOKAHEAD_SAMPLES):
-            item = next(self.planned, None)
-            if item is None:
+            items = self._next_items()
+            if not items:
                 return
-            batch, positions = item
-            rows = self.rows_of(positions)
-            self.queue.append((batch, positions, rows))
-            self.queued += len(rows)
+            rows = self.rows_of(np.concatenate([positions for _, positions in items]))
+            start = 0
+            for batch, positions in items:
+                mine = rows[start:start + len(positions)]
+                start += len(positions)
+                self.queue.append((batch, positions, mine))
+                self.queued += len(mine)
             for shard in self.shard_of_row[rows].tolist():
                 self.live[shard] = self.live.get(shard, 0) + 1
+
+    def _next_items(self) -> list[tuple[int, np.ndarray]]:
+        """The next planned batches, at least ``_PLAN_SAMPLES`` positions' worth (fewer at the end): the rows of
+        many small batches are found in one vectorised pass instead of one pass per batch."""
+        items, count = [], 0
+        while count < _PLAN_SAMPLES:
+            item = next(self.planned, None)
+            if item is None:
+                break
+            items.append(item)
+            count += len(item[1])
+        return items
 
 
 # --------------------------------------------------------------------------------------------------- stream
@@ -418,8 +434,8 @@ class Stream:
         return np.where(cat.shard_bytes >= 0, cat.shard_bytes, sizes)
 
     def rows_at(self, positions: np.ndarray, schedule: Schedule | None = None) -> np.ndarray:
-        """Catalogue rows at consecutive global positions."""
-        groups, numbers = self._draws(int(positions[0]), len(positions), schedule or self.schedule())
+        """Catalogue rows at global positions (any, in any order)."""
+        groups, numbers = self._draws(np.asarray(positions, np.int64), schedule or self.schedule())
         rows = np.empty(len(groups), np.int64)
         order = self.order()
         for g in np.unique(groups):
@@ -427,22 +443,29 @@ class Stream:
             rows[chosen] = order.rows(int(g), numbers[chosen])
         return rows
 
-    def _draws(self, start: int, n: int, schedule: Schedule) -> tuple[np.ndarray, np.ndarray]:
-        """Draws of [start, start + n), computed a block of positions at a time."""
+    def _draws(self, positions: np.ndarray, schedule: Schedule) -> tuple[np.ndarray, np.ndarray]:
+        """(group, draw number) at each position, computed a block of positions at a time."""
         block = _DRAW_BLOCK
-        first, last = start // block, (start + n - 1) // block
-        parts = []
-        for b in range(first, last + 1):
-            cached = self._draw_blocks.get((self.epoch, b))
-            if cached is None:
-                if len(self._draw_blocks) > 8:
-                    self._draw_blocks.clear()
-                cached = self._draw_blocks[(self.epoch, b)] = schedule.draws(b * block, block)
-            parts.append(cached)
-        groups = np.concatenate([p[0] for p in parts])
-        numbers = np.concatenate([p[1] for p in parts])
-        offset = start - first * block
-        return groups[offset:offset + n], numbers[offset:offset + n]
+        blocks = positions // block
+        first, last = int(blocks.min()), int(blocks.max())
+        if first == last:  # the usual case: one lookup, no masks
+            groups, numbers = self._draw_block(first, schedule)
+            return groups[positions - first * block], numbers[positions - first * block]
+        groups, numbers = np.empty(len(positions), np.int64), np.empty(len(positions), np.int64)
+        for b in np.unique(blocks).tolist():
+            chosen = blocks == b
+            block_groups, block_numbers = self._draw_block(b, schedule)
+            groups[chosen] = block_groups[positions[chosen] - b * block]
+            numbers[chosen] = block_numbers[positions[chosen] - b * block]
+        return groups, numbers
+
+    def _draw_block(self, b: int, schedule: Schedule) -> tuple[np.ndarray, np.ndarray]:
+        cached = self._draw_blocks.get((self.epoch, b))
+        if cached is None:
+            if len(self._draw_blocks) > 8:
+                self._draw_blocks.clear()
+            cached = self._draw_blocks[(self.epoch, b)] = schedule.draws(b * _DRAW_BLOCK, _DRAW_BLOCK)
+        return cached
 
     # ---------------------------------------------------------------------------------------------- batches
 
@@ -524,6 +547,8 @@ class Stream:
         return self._io
 
     def _sample(self, row: int, position: int) -> dict | None:
+        """The decoded (and augmented) sample, or None when it cannot be had: any exception of reading, decoding
+        or augmenting one sample costs that sample only (reported in ``errors``), unless ``on_error="raise"``."""
         info = self.describe(row, position)
         shard = int(self.catalogue.shard[row])
         try:
@@ -533,23 +558,25 @@ class Stream:
                 self._check_extent(row, shard)
                 return info
             sample, meta = self._read(row, shard)
-        except (ShardFormatError, OSError, ValueError) as exc:
+            out = {**info, "rgb": sample.rgb, "depth": sample.depth, "intrinsics": sample.intrinsics,
+                   "cam_to_world": sample.cam_to_world, "gravity": sample.gravity, "label_type": sample.label_type,
+                   "metric": sample.metric, "domain": sample.domain, "meta": meta}
+            if self.augment is not None:
+                out = self.augment(out, np.random.default_rng([self.seed, self.epoch, position, 1]))
+        except Exception as exc:  # noqa: BLE001 - hostile bytes can raise anything (a nested JSON: RecursionError)
             if isinstance(exc, OSError):  # missing or unreadable: its other samples fail without asking again
                 self._bad_shards[shard] = exc
             if self.on_error == "raise":
                 raise
             self._report(info["key"], shard, exc)
             return None
-        out = {**info, "rgb": sample.rgb, "depth": sample.depth, "intrinsics": sample.intrinsics,
-               "cam_to_world": sample.cam_to_world, "gravity": sample.gravity, "label_type": sample.label_type,
-               "metric": sample.metric, "domain": sample.domain, "meta": meta}
-        if self.augment is not None:
-            out = self.augment(out, np.random.default_rng([self.seed, self.epoch, position, 1]))
         return out  # masks are the depth's own codes: valid = finite, sky = +inf (the collate stacks them)
 
     def _report(self, key: str, shard: int, exc: Exception) -> None:
         url = self.catalogue.shard_url(shard)
         problem = "the shard is missing" if isinstance(exc, FileNotFoundError) else str(exc).removeprefix(f"{url}: ")
+        if not isinstance(exc, (ShardFormatError, OSError, ValueError)):  # not a format error: say what it was
+            problem = f"{type(exc).__name__}: {problem}"
         self.errors.append({"shard": url, "key": key, "error": problem})
         if shard not in self._warned:
             self._warned.add(shard)

@@ -96,3 +96,15 @@ def s3(tmp_path):
     server.wait(timeout=10)
 
 
+def huge_png_header(width: int, height: int) -> bytes:
+    """A PNG (per the PNG specification: signature, IHDR, IDAT, IEND, each chunk with its CRC) whose header claims
+    width × height pixels of 8-bit RGB but whose data holds almost nothing."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\0" * 10))
+            + chunk(b"IEND", b""))

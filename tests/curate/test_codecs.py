@@ -5,6 +5,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from curate import codecs
+from tests.conftest import huge_png_header
 
 
 def test_png_round_trip_is_exact_and_keeps_rgb_order():
@@ -190,3 +191,22 @@ def test_half_conversion_keeps_the_shape_of_tiny_arrays(shape):
     values = np.arange(1, 1 + int(np.prod(shape)), dtype=np.float32).reshape(shape)
     assert codecs.to_half(values).shape == shape and codecs.from_half(values.astype(np.float16)).shape == shape
     assert np.array_equal(codecs.to_half(values), values.astype(np.float16))
+
+
+def test_json_nested_deeper_than_the_parser_recurses_is_a_codec_error():
+    with pytest.raises(codecs.CodecError, match="nested too deeply"):
+        codecs.decode_json(b"[" * 100_000)
+    value = codecs.decode_json(b"[" * 50 + b"]" * 50)  # nesting a reader meets is read
+    for _ in range(49):
+        value = value[0]
+    assert value == []
+
+
+def test_an_image_header_claiming_billions_of_pixels_is_a_codec_error(tmp_path):
+    data = huge_png_header(60_000, 60_000)  # 3.6e9 pixels: OpenCV raises rather than returning None
+    with pytest.raises(codecs.CodecError, match="not a decodable image"):
+        codecs.decode_rgb(data)
+    path = tmp_path / "huge.png"
+    path.write_bytes(data)
+    with pytest.raises(codecs.CodecError, match="huge.png"):
+        codecs.read_image_file(str(path))

@@ -110,3 +110,37 @@ def test_a_broken_run_is_a_message_naming_the_file(run, tmp_path, damage, messag
         target.write_bytes(target.read_bytes()[: target.stat().st_size // 2])
     with pytest.raises(CatalogueError, match=message):
         load_catalogue([str(copy)])
+
+
+def test_a_forked_worker_makes_its_own_s3_client_without_parsing_botocore_models_again(s3):
+    """A DataLoader worker is forked each epoch and makes its own S3 filesystem (s3fs refuses an inherited one);
+    its client must reuse the service models the parent parsed, not read botocore's JSON files again."""
+    import botocore.loaders
+
+    from sharding.catalogue import filesystem
+
+    env, fs = s3
+    fs.pipe("curate-test/RUN/x", b"12345")
+    options = {"endpoint_url": env["FSSPEC_S3_ENDPOINT_URL"], "key": "test", "secret": "test"}
+    parent, _ = filesystem("s3://curate-test/RUN", options, private=True)
+    assert parent.size("curate-test/RUN/x") == 5  # the parent's client parses the models (the catalogue load)
+    reads, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the worker: count JSON model files that its first request reads
+        try:
+            files = []
+            original = botocore.loaders.JSONFileLoader.load_file
+            botocore.loaders.JSONFileLoader.load_file = lambda self, path: files.append(path) or original(self, path)
+            child, _ = filesystem("s3://curate-test/RUN", options)
+            answer = {"size": child.size("curate-test/RUN/x"), "files": files,
+                      "own_session": child.session is not parent.session}
+        except BaseException as exc:  # noqa: BLE001 - reported to the parent, which fails the test
+            answer = {"error": repr(exc)}
+        os.write(write, json.dumps(answer).encode())
+        os._exit(0)
+    os.close(write)
+    with os.fdopen(reads) as r:
+        answer = json.loads(r.read() or "{}")
+    os.waitpid(pid, 0)
+    assert answer.get("size") == 5, answer
+    assert answer["own_session"] and answer["files"] == []

@@ -11,7 +11,7 @@ from sharding.augment import Augment
 from sharding.format import ShardFormatError
 from sharding.shard_io import ShardCache
 from sharding.stream import Schedule, Stream, StreamError, StreamOptions
-from tests.conftest import run_cli, small_run
+from tests.conftest import huge_png_header, run_cli, small_run
 
 
 @pytest.fixture(scope="module")
@@ -220,6 +220,20 @@ def shard_bytes(run):
     return {name: os.path.getsize(os.path.join(folder, name)) for name in os.listdir(folder)}
 
 
+def test_rows_at_any_positions_agree_with_the_batches_the_stream_yields(many_shards):
+    """The stream finds the rows of many batches in one pass (and of positions in several draw blocks): the rows
+    of any positions, in any order, are those of each position alone, and the batches yield them."""
+    stream = Stream([many_shards], decode=False, seed=5, batch_size=2, epoch_size=9000, block_bytes=40000)
+    everything = stream.rows_at(np.arange(9000))  # 9000 positions: three draw blocks of 4096
+    picked = np.random.default_rng(0).permutation(9000)[:500]
+    assert stream.rows_at(picked).tolist() == everything[picked].tolist()
+    assert [int(stream.rows_at(np.array([p]))[0]) for p in picked[:40]] == everything[picked[:40]].tolist()
+    cat = stream.catalogue
+    yielded = [s["key"] for worker in (0, 1) for _, samples in stream.batches(worker, 2) for s in samples]
+    expected = [cat.key_of(r) for w in (0, 1) for b in range(w, len(stream), 2) for r in everything[2 * b: 2 * b + 2]]
+    assert yielded == expected
+
+
 @pytest.mark.parametrize("shards_per_block", [1, 2, 3])
 def test_an_epoch_is_every_sample_once_in_blocks_of_block_bytes(many_shards, shards_per_block):
     sizes = shard_bytes(many_shards)
@@ -321,6 +335,44 @@ def test_a_flipped_byte_in_a_jpeg_an_exr_or_a_meta_json_is_named_and_costs_no_ne
         assert len(list(unchecked)) >= 16
     with pytest.raises(ShardFormatError, match="crc32 mismatch"):
         list(Stream([run], seed=0, on_error="raise"))
+
+
+def test_any_exception_of_one_sample_costs_that_sample_only(many_shards, tmp_path):
+    """Hostile bytes can raise what no decoder names: a meta.json of nothing but "[" (valid length, no crc32
+    check) makes Python's JSON parser recurse until RecursionError; an augment can fail on one odd sample."""
+    import tarfile
+
+    run = str(tmp_path / "RUN")
+    shutil.copytree(many_shards, run)
+    hostile = {}
+    for index, ext, payload in ((2, ".meta.json", lambda n: b"[" * n),
+                                (5, ".rgb.jpg", lambda n: huge_png_header(60_000, 60_000).ljust(n, b"\0"))):
+        path = os.path.join(run, "shards", sorted(os.listdir(os.path.join(run, "shards")))[index])
+        with tarfile.open(path) as tar:
+            member = next(m for m in tar.getmembers() if m.name.endswith(ext))
+        data = bytearray(open(path, "rb").read())
+        data[member.offset_data: member.offset_data + member.size] = payload(member.size)
+        open(path, "wb").write(bytes(data))
+        hostile[member.name.rsplit(".", 2)[0]] = ext
+    stream = Stream([run], seed=0, verify=False)
+    with pytest.warns(UserWarning, match="nested too deeply|not a decodable image"):
+        samples = list(stream)
+    assert sorted(e["key"] for e in stream.errors) == sorted(hostile) and len(samples) == 16
+
+    def fussy(sample, rng):
+        if sample["key"] == odd:
+            raise RuntimeError("cannot augment this one")
+        return sample
+
+    odd = samples[5]["key"]
+    picky = Stream([many_shards], seed=0, augment=fussy)
+    with pytest.warns(UserWarning, match="RuntimeError: cannot augment this one"):
+        kept = [s["key"] for s in picky]
+    assert kept == [s["key"] for s in Stream([many_shards], seed=0) if s["key"] != odd]
+    assert picky.errors == [{"shard": picky.errors[0]["shard"], "key": odd,
+                             "error": "RuntimeError: cannot augment this one"}]
+    with pytest.raises(RuntimeError, match="cannot augment"):
+        list(Stream([many_shards], seed=0, augment=fussy, on_error="raise"))
 
 
 def s3_options(env):
