@@ -34,11 +34,21 @@ def _percentile(cumulative: np.ndarray, q: float) -> float:
     return float(np.searchsorted(cumulative, q * cumulative[-1], side="left"))
 
 
+def every_fourth_pixel(rgb: np.ndarray) -> np.ndarray:
+    """``rgb[::4, ::4]`` as a contiguous array, each pixel moved as one 3-byte item: numpy's strided copy of
+    single bytes took 2.5× as long (0.24 vs 0.10 ms at 640×480, 2.1 vs 0.8 ms at 1920×1280)."""
+    h, w, channels = rgb.shape
+    if channels != 3 or not rgb.flags.c_contiguous:
+        return np.ascontiguousarray(rgb[::4, ::4])
+    pixels = rgb.view(np.dtype((np.void, 3))).reshape(h, w)
+    return np.ascontiguousarray(pixels[::4, ::4]).view(np.uint8).reshape((h + 3) // 4, (w + 3) // 4, 3)
+
+
 def score(sample, thresholds: dict) -> dict[str, float]:
     gray = working_gray(sample.rgb)
     import cv2
 
-    probe = np.ascontiguousarray(sample.rgb[::4, ::4])
+    probe = every_fourth_pixel(sample.rgb)
     clipped = cv2.inRange(probe, (250, 0, 0), (255, 255, 255)) | cv2.inRange(probe, (0, 250, 0), (255, 255, 255))
     clipped |= cv2.inRange(probe, (0, 0, 250), (255, 255, 255))
     histogram = cv2.calcHist([gray], [0], None, [256], [0, 256]).ravel()

@@ -113,8 +113,8 @@ def s3_session():
 
     A new S3 client parses botocore's JSON service models (S3's API, endpoint rules, partitions) unless its
     session's loader has them already, and s3fs makes a new session in every process. A DataLoader worker is
-    forked anew each epoch and makes its own filesystem, so each worker parsed them again: about 0.15 s of CPU
-    per worker per epoch on 2 cores, a third of a worker's time to its first batch on S3. The loader here is made
+    forked anew each epoch and makes its own filesystem, so each worker parsed them again: its filesystem and
+    first request took 0.21–0.29 s of CPU, 0.11 s with the parent's models (a 2-core VM). The loader here is made
     once, filled by the first client (in the parent, by the catalogue's load), and every session made later, in
     this process or a forked one, is given it; only the parsed models are shared. Each process still makes its
     own session and client, and its own connections and event loop (s3fs refuses an inherited instance). The

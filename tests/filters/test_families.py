@@ -101,6 +101,14 @@ def test_a_wall_close_up_has_no_ordering_without_gravity():
                           th("topdown")) == "topdown_no_ordering"
 
 
+@pytest.mark.parametrize("shape", [(480, 640, 3), (481, 643, 3), (1, 1, 3), (5, 3, 3), (7, 9, 4), (6, 6, 1)])
+def test_the_exposure_probe_is_every_fourth_pixel(shape):
+    rgb = np.random.default_rng(0).integers(0, 256, shape, dtype=np.uint8)
+    for image in (rgb, rgb[:, ::-1], rgb[1:]):  # contiguous, and views that are not
+        probe = exposure.every_fourth_pixel(image)
+        assert probe.flags.c_contiguous and np.array_equal(probe, image[::4, ::4])
+
+
 def test_exposure_percentiles_come_from_the_histogram():
     s = sample(rgb=np.tile(np.arange(256, dtype=np.uint8)[None, :, None], (4, 1, 3)))
     scores = exposure.score(dataclasses.replace(s, depth=np.ones((4, 256), np.float32)), th("exposure"))

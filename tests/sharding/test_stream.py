@@ -227,6 +227,7 @@ def test_rows_at_any_positions_agree_with_the_batches_the_stream_yields(many_sha
     everything = stream.rows_at(np.arange(9000))  # 9000 positions: three draw blocks of 4096
     picked = np.random.default_rng(0).permutation(9000)[:500]
     assert stream.rows_at(picked).tolist() == everything[picked].tolist()
+    assert stream.rows_at(np.array([], np.int64)).tolist() == []
     assert [int(stream.rows_at(np.array([p]))[0]) for p in picked[:40]] == everything[picked[:40]].tolist()
     cat = stream.catalogue
     yielded = [s["key"] for worker in (0, 1) for _, samples in stream.batches(worker, 2) for s in samples]
