@@ -96,14 +96,14 @@ def filesystem(url: str, storage_options: dict | None = None, private: bool = Fa
 
     options = {**(storage_options or {}), **({"skip_instance_cache": True} if private else {})}
     if url.startswith(("s3://", "s3a://")) and not {"session", "profile"} & options.keys():
-        options["session"] = s3_session()
-        if options["session"] is None:
-            del options["session"]
+        session = s3_session()
+        if session is not None:
+            options["session"] = session
     fs, path = fsspec.core.url_to_fs(url, **options)
     return fs, path.rstrip("/")
 
 
-_s3_sessions: dict[int, object] = {}  # process id → its aiobotocore session
+_s3_session: tuple[int, object] | None = None  # (process id, its aiobotocore session)
 _s3_models = None  # botocore's data loader, holding the service models it has parsed
 
 
@@ -125,17 +125,15 @@ def s3_session():
     except ImportError:
         return None
 
-    global _s3_models
-    pid = os.getpid()
-    if pid not in _s3_sessions:
+    global _s3_session, _s3_models
+    if _s3_session is None or _s3_session[0] != os.getpid():  # a forked process makes its own
         session = AioSession()
         if _s3_models is None:
             _s3_models = session.get_component("data_loader")
         else:
             session.register_component("data_loader", _s3_models)
-        _s3_sessions.clear()  # a forked process keeps nothing of its parent's session
-        _s3_sessions[pid] = session
-    return _s3_sessions[pid]
+        _s3_session = (os.getpid(), session)
+    return _s3_session[1]
 
 
 # ------------------------------------------------------------------------------------------------- writing

@@ -446,13 +446,7 @@ class Stream:
     def _draws(self, positions: np.ndarray, schedule: Schedule) -> tuple[np.ndarray, np.ndarray]:
         """(group, draw number) at each position, computed a block of positions at a time."""
         block = _DRAW_BLOCK
-        if not len(positions):
-            return np.empty(0, np.int64), np.empty(0, np.int64)
         blocks = positions // block
-        first, last = int(blocks.min()), int(blocks.max())
-        if first == last:  # the usual case: one lookup, no masks
-            groups, numbers = self._draw_block(first, schedule)
-            return groups[positions - first * block], numbers[positions - first * block]
         groups, numbers = np.empty(len(positions), np.int64), np.empty(len(positions), np.int64)
         for b in np.unique(blocks).tolist():
             chosen = blocks == b
