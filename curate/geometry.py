@@ -297,27 +297,91 @@ def interpolate_pose(times: np.ndarray, quaternions: np.ndarray, translations: n
 
 def percentiles(values: np.ndarray, q: list[float] | tuple[float, ...]) -> list[float]:
     """``np.percentile(values, q)`` (its default ``linear`` method), to the last bit, for finite values, in a
-    fraction of its time on the 16k–64k depth probes the filters and the manifest take per sample: the values are
-    sorted (numpy's vectorised sort), and the two order statistics around each virtual index ``(n − 1)·q/100``
-    are interpolated as numpy's ``_lerp`` does (numpy/lib/_function_base_impl.py, ``_QuantileMethods['linear']``,
-    ``_get_indexes``, ``_lerp``), instead of numpy's selection (which costs as much again on sorted input). NaN
-    in the values goes to numpy itself."""
-    ordered = np.sort(np.asarray(values).ravel())
-    fractions = np.true_divide(np.asarray(q, dtype=np.float64), 100)
-    if not ordered.size or np.isnan(ordered[-1]) or not np.all((fractions >= 0) & (fractions <= 1)):
-        return [float(v) for v in np.percentile(ordered, q)]  # numpy's own answer, or its error
-    virtual = (ordered.size - 1) * fractions
-    previous = np.floor(virtual)
-    following = previous + 1
-    last = virtual >= ordered.size - 1
-    previous[last] = following[last] = -1
-    first = virtual < 0
-    previous[first] = following[first] = 0
-    gamma = virtual - previous
-    low, high = ordered[previous.astype(np.intp)], ordered[following.astype(np.intp)]
-    step = high - low
-    value = np.where(gamma >= 0.5, high - step * (1 - gamma), low + step * gamma)
-    return [float(v) for v in value]
+    fraction of its time on the 16k–64k depth probes the filters and the manifest take per sample: the two order
+    statistics around each virtual index ``(n − 1)·q/100`` are selected (`_select`) and interpolated as
+    numpy's ``_lerp`` does (numpy/lib/_function_base_impl.py, ``_QuantileMethods['linear']``, ``_get_indexes``,
+    ``_lerp``), where numpy sorts. NaN in the values goes to numpy itself."""
+    work = np.array(values, copy=True).ravel()
+    fractions = np.true_divide(np.asarray(q, dtype=np.float64), 100).tolist()
+    if not work.size or np.isnan(work.max()) or not all(0 <= f <= 1 for f in fractions):
+        return [float(v) for v in np.percentile(work, q)]  # numpy's own answer, or its error
+    return _interpolate(work, 0, work.size, fractions)
+
+
+def finite_percentiles(values: np.ndarray, q: list[float] | tuple[float, ...]) -> list[float] | None:
+    """`percentiles` of the finite values alone (NaN and ±inf left out, as ``values[np.isfinite(values)]``
+    would), None when there is none. The infinities and NaN are counted, not removed: selection ranks them
+    −inf, the finite values, +inf, NaN, so the finite values are the ranks between the counts."""
+    fractions = np.true_divide(np.asarray(q, dtype=np.float64), 100).tolist()
+    if not all(0 <= f <= 1 for f in fractions):
+        return [float(v) for v in np.percentile(values, q)]  # numpy's error
+    work = np.array(values, copy=True).ravel()  # contiguous: a strided probe took 12× as long to reduce
+    if not work.size:
+        return None
+    low, high = float(work.min()), float(work.max())  # NaN if any value is NaN
+    below = int(np.count_nonzero(work == -np.inf)) if not low > -np.inf else 0
+    above = int(np.count_nonzero(work == np.inf)) if not high < np.inf else 0
+    above += int(np.count_nonzero(np.isnan(work))) if math.isnan(high) else 0
+    if below + above == work.size:
+        return None
+    return _interpolate(work, below, work.size - above, fractions)
+
+
+def _interpolate(work: np.ndarray, first: int, end: int, fractions: list[float]) -> list[float]:
+    """numpy's linear percentiles of the ranks ``first … end − 1`` of the flat array ``work`` (which it
+    reorders), each fraction in [0, 1]; the arithmetic is numpy's, element for element: the virtual index and
+    weight in float64, the step between the two order statistics in the values' dtype, the result in float64."""
+    n = end - first
+    spans = []
+    for fraction in fractions:
+        virtual = (n - 1) * fraction
+        if virtual >= n - 1:  # numpy takes the last value twice, with its index −1 in the weight
+            spans.append((n - 1, n - 1, virtual + 1))
+        else:
+            previous = math.floor(virtual)
+            spans.append((previous, previous + 1, virtual - previous))
+    ranked = _select(work, sorted({first + rank for span in spans for rank in span[:2]}))
+    result = []
+    for previous, following, gamma in spans:
+        low, high = ranked[first + previous], ranked[first + following]
+        step = float(high - low)
+        result.append(float(high) - step * (1 - gamma) if gamma >= 0.5 else float(low) + step * gamma)
+    return result
+
+
+def order_statistics(values: np.ndarray, ranks: list[int]) -> dict[int, np.generic]:
+    """The values at the given ranks (0-based, ascending, distinct) of the sorted flat array, as numpy scalars,
+    without sorting it (`_select` on a copy). NaN ranks last, as numpy sorts it."""
+    return _select(np.array(values, copy=True).ravel(), ranks)
+
+
+def _select(work: np.ndarray, ranks: list[int]) -> dict[int, np.generic]:
+    """`order_statistics` of the flat array ``work``, reordering it: it is partitioned (numpy's vectorised
+    selection) at the wanted ranks, each within the span its neighbours left, except a rank just above a pivot,
+    which is the smallest value between that pivot and the next."""
+    pivots: list[int] = []
+    for rank in ranks:
+        if not pivots or pivots[-1] != rank - 1:
+            pivots.append(rank)
+    _partition(work, pivots, 0, work.size)
+    found = {rank: work[rank] for rank in pivots}
+    for rank in ranks:
+        if rank not in found:  # rank − 1 is a pivot: the smallest value between it and the next pivot
+            following = next((p for p in pivots if p > rank), work.size)
+            found[rank] = np.fmin.reduce(work[rank:following])  # NaN (ranked last) only if all there are NaN
+    return found
+
+
+def _partition(work: np.ndarray, pivots: list[int], start: int, stop: int) -> None:
+    """Put the value of each rank in ``pivots`` (all within [start, stop)) at its place, every value before it
+    no larger and every value after it no smaller, touching only ``work[start:stop]``."""
+    if not pivots:
+        return
+    middle = len(pivots) // 2
+    rank = pivots[middle]
+    work[start:stop].partition(rank - start)
+    _partition(work, pivots[:middle], start, rank)
+    _partition(work, pivots[middle + 1:], rank + 1, stop)
 
 
 def percentile(values: np.ndarray, q: float) -> float:

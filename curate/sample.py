@@ -139,6 +139,14 @@ def _check_intrinsics(k: Any, fail) -> None:
         fail("intrinsics", f"bottom row must be [0, 0, 1], got {k[2].tolist()}")
 
 
+# ``np.allclose(a, b, atol=…)`` is ``|a − b| ≤ atol + 1e-5·|b|`` element-wise; spelled out here with its
+# tolerances precomputed, since the function's own overhead was most of a sample's validation (0.1 ms a pose).
+_BOTTOM_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_BOTTOM_ROW_TOLERANCE = 1e-8 + 1e-5 * _BOTTOM_ROW
+_IDENTITY = np.eye(3)
+_ORTHONORMAL_TOLERANCE = 1e-5 + 1e-5 * _IDENTITY
+
+
 def _check_optional_matrix(name: str, m: Any, fail) -> None:
     if m is None:
         return
@@ -146,10 +154,11 @@ def _check_optional_matrix(name: str, m: Any, fail) -> None:
         fail(name, f"must be a float64 4×4 array or None, got {getattr(m, 'shape', type(m).__name__)}")
     if not np.isfinite(m).all():
         fail(name, "has non-finite entries")
-    if not np.allclose(m[3], [0, 0, 0, 1]):
+    if not (np.abs(m[3] - _BOTTOM_ROW) <= _BOTTOM_ROW_TOLERANCE).all():
         fail(name, f"bottom row must be [0, 0, 0, 1], got {m[3].tolist()}")
     rotation = m[:3, :3]
-    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-5) or np.linalg.det(rotation) < 0:
+    orthonormal = (np.abs(rotation @ rotation.T - _IDENTITY) <= _ORTHONORMAL_TOLERANCE).all()
+    if not orthonormal or np.linalg.det(rotation) < 0:
         fail(name, "rotation part is not a proper rotation")
 
 

@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from curate.geometry import percentiles
+from curate.geometry import finite_percentiles
 from curate.sample import depth_census
 
 NAME = "depth_range"
@@ -31,11 +31,10 @@ def score(sample, thresholds: dict) -> dict[str, float]:
     depth = sample.depth
     scores = {"metric": 1.0 if sample.metric else 0.0, "range_max": float(high),
               "below_frac": 0.0, "above_frac": 0.0, "median": math.nan, "p99": math.nan}
-    probe = depth.ravel()[:: max(1, depth.size // _STRIDE_TARGET)]
-    probe = probe[np.isfinite(probe)]
-    if not probe.size:
+    found = finite_percentiles(depth.ravel()[:: max(1, depth.size // _STRIDE_TARGET)], [50, 99])
+    if found is None:
         return scores
-    median, p99 = percentiles(probe, [50, 99])
+    median, p99 = found
     census = depth_census(depth)
     finite = max(census.finite + census.neginf, 1)  # validated maps have no -inf
     scores.update(median=float(median), p99=float(p99), below_frac=census.count_below(low) / finite,

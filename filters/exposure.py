@@ -49,15 +49,15 @@ def score(sample, thresholds: dict) -> dict[str, float]:
     import cv2
 
     probe = every_fourth_pixel(sample.rgb)
-    clipped = cv2.inRange(probe, (250, 0, 0), (255, 255, 255)) | cv2.inRange(probe, (0, 250, 0), (255, 255, 255))
-    clipped |= cv2.inRange(probe, (0, 0, 250), (255, 255, 255))
+    red, green, blue = cv2.split(probe)  # a channel ≥ 250 is one whose pixel's brightest channel is ≥ 250
+    clipped = cv2.threshold(cv2.max(cv2.max(red, green), blue), 249, 255, cv2.THRESH_BINARY)[1]
     histogram = cv2.calcHist([gray], [0], None, [256], [0, 256]).ravel()
     cumulative = np.cumsum(histogram)
     total = float(cumulative[-1])
     return {
         "dark_frac": float(cumulative[5]) / total,
         "bright_frac": float(total - cumulative[249]) / total,
-        "clipped_frac": np.count_nonzero(clipped) / clipped.size if clipped.size else 0.0,
+        "clipped_frac": cv2.countNonZero(clipped) / clipped.size if clipped.size else 0.0,
         "median": _percentile(cumulative, 0.50),
         "p1": _percentile(cumulative, 0.01),
         "p99": _percentile(cumulative, 0.99),

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from curate.geometry import focal_summary, percentiles
+from curate.geometry import finite_percentiles, focal_summary
 from curate.sample import depth_census
 
 STATUSES = ("kept", "dropped", "error")
@@ -63,12 +63,8 @@ def depth_stats(depth: np.ndarray) -> dict[str, float]:
     """
     census = depth_census(depth)
     stats = {"valid_frac": (census.finite + census.neginf) / depth.size, "sky_frac": census.sky / depth.size}
-    probe = depth.ravel()[:: max(1, depth.size // PERCENTILE_SAMPLE)]
-    probe = probe[np.isfinite(probe)]
-    if probe.size:
-        p5, p50, p95 = percentiles(probe, [5, 50, 95])
-    else:
-        p5 = p50 = p95 = float("nan")
+    found = finite_percentiles(depth.ravel()[:: max(1, depth.size // PERCENTILE_SAMPLE)], [5, 50, 95])
+    p5, p50, p95 = found if found is not None else [float("nan")] * 3
     stats.update(depth_p5=float(p5), depth_p50=float(p50), depth_p95=float(p95))
     return stats
 

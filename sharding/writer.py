@@ -1,15 +1,18 @@
 """Writing a task's samples into tar shards of bounded size, each published by rename when complete.
 
 Tar members are written deterministically (mtime 0, uid/gid 0, no user names, mode 0644, PAX headers), so the
-same samples always give the same bytes. A shard in progress is ``NAME.tar.tmp``; only a finished shard has the
+same samples always give the same bytes: those Python's ``tarfile`` writes in ``PAX_FORMAT`` stream mode,
+headers and the closing blocks alike, built here directly (`member_header`), since its stream copied each
+shard's bytes over and over (it keeps a 10 KiB window by slicing what is left) and its header a member took
+longer than the member's hashing. A shard in progress is ``NAME.tar.tmp``; only a finished shard has the
 ``.tar`` name, so a crash never leaves a truncated file that looks complete.
 """
 
 from __future__ import annotations
 
 import hashlib
-import io
 import os
+import struct
 import tarfile
 import zlib
 from collections import Counter
@@ -55,8 +58,8 @@ class ShardWriter:
         self.directory, self.source, self.task, self.max_bytes = directory, source, task, max_bytes
         self.records: list[ShardRecord] = []
         self._part = 0
-        self._file: io.BufferedWriter | None = None
-        self._tar: tarfile.TarFile | None = None
+        self._file = None
+        self._offset = 0
         self._hash = hashlib.sha256()
         self._record: ShardRecord | None = None
 
@@ -72,9 +75,8 @@ class ShardWriter:
             self._publish()
         if self._record is None:
             self._open()
-        start = self._tar.offset
-        self._tar.fileobj.write(blob)  # the same bytes TarFile.addfile writes, member by member
-        self._tar.offset += len(blob)
+        start = self._offset
+        self._append(blob)  # the same bytes TarFile.addfile writes, member by member
         record = self._record
         record.count += 1
         record.bytes += len(blob)
@@ -87,16 +89,11 @@ class ShardWriter:
 
     @staticmethod
     def _sample_blocks(members: list[tuple[str, bytes]]) -> bytes:
-        """The tar blocks of one sample's members: a PAX/ustar header each (mtime 0, uid/gid 0, no user names,
-        mode 0644), the payload, NUL padding to the 512-byte block."""
+        """The tar blocks of one sample's members: a header each (`member_header`), the payload, NUL padding to
+        the 512-byte block."""
         parts = []
         for name, data in members:
-            info = tarfile.TarInfo(name)
-            info.size, info.mtime, info.mode = len(data), 0, 0o644
-            info.uid = info.gid = 0
-            info.uname = info.gname = ""
-            parts += [info.tobuf(tarfile.PAX_FORMAT, "utf-8", "surrogateescape"), data,
-                      tarfile.NUL * (-len(data) % tarfile.BLOCKSIZE)]
+            parts += [member_header(name, len(data)), data, tarfile.NUL * (-len(data) % tarfile.BLOCKSIZE)]
         return b"".join(parts)
 
     def _open(self) -> None:
@@ -104,11 +101,15 @@ class ShardWriter:
         self._record = ShardRecord(name)
         self._hash = hashlib.sha256()
         self._file = open(os.path.join(self.directory, name + ".tmp"), "wb")
-        self._tar = tarfile.open(fileobj=_HashingWriter(self._file, self._hash), mode="w|",
-                                 format=tarfile.PAX_FORMAT)
+        self._offset = 0
+
+    def _append(self, data: bytes) -> None:
+        self._file.write(data)
+        self._hash.update(data)
+        self._offset += len(data)
 
     def _publish(self) -> None:
-        self._tar.close()
+        self._append(archive_end(self._offset))
         self._file.close()
         record = self._record
         final = os.path.join(self.directory, record.name)
@@ -116,7 +117,7 @@ class ShardWriter:
         record.sha256 = self._hash.hexdigest()
         os.replace(final + ".tmp", final)
         self.records.append(record)
-        self._record, self._tar, self._file = None, None, None
+        self._record, self._file = None, None
         self._part += 1
 
     def close(self) -> list[ShardRecord]:
@@ -127,21 +128,41 @@ class ShardWriter:
     def abort(self) -> None:
         """Drop the part in progress (its temporary file), keeping what was published."""
         if self._file is not None:
-            self._tar.close()  # flush the stream before its file goes, then throw both away
             self._file.close()
             os.remove(os.path.join(self.directory, self._record.name + ".tmp"))
-            self._record, self._tar, self._file = None, None, None
+            self._record, self._file = None, None
 
 
-class _HashingWriter(io.RawIOBase):
-    """A write-only stream that hashes what passes through it."""
+# The fields of a ustar header after the name (tarfile.TarInfo._create_header): mode, uid, gid (octal, NUL
+# ended), then size and mtime, the checksum, and the rest, for a regular file of mode 0644, uid/gid 0, mtime 0, no
+# link, user or group names, device numbers or prefix.
+_OWNER = b"0000644\0" + b"0000000\0" * 2
+_AFTER_SIZE = b"00000000000\0"
+_TAIL = b"0" + b"\0" * 100 + tarfile.POSIX_MAGIC + b"\0" * (32 + 32 + 8 + 8 + 155 + 12)
+_FIXED_SUM = sum(_OWNER) + sum(_AFTER_SIZE) + sum(_TAIL) + 8 * ord(" ")  # the checksum counts its field as spaces
 
-    def __init__(self, file: io.BufferedWriter, digest) -> None:
-        self._file, self._digest = file, digest
 
-    def writable(self) -> bool:
-        return True
+def member_header(name: str, size: int) -> bytes:
+    """The header block(s) ``tarfile.TarInfo.tobuf(tarfile.PAX_FORMAT, "utf-8", "surrogateescape")`` gives a
+    regular member ``name`` of ``size`` bytes, mode 0644, uid/gid 0, mtime 0, no user or group names: for an
+    ASCII name of at most 100 characters and a size below 8 GiB a plain ustar block, packed here (the checksum
+    is 256 plus the sum of the other bytes, as six octal digits, NUL, space); anything else (a longer or
+    non-ASCII name, a larger size) needs a PAX extended header first, and gets tarfile's own."""
+    if name.isascii() and len(name) <= 100 and 0 <= size < 8 ** 11:
+        encoded = name.encode("ascii")
+        size_field = b"%011o\0" % size
+        checksum = _FIXED_SUM + sum(encoded) + sum(size_field)
+        return b"".join((encoded, b"\0" * (100 - len(encoded)), _OWNER, size_field, _AFTER_SIZE,
+                         b"%06o\0 " % checksum, _TAIL))
+    info = tarfile.TarInfo(name)
+    info.size, info.mtime, info.mode = size, 0, 0o644
+    info.uid = info.gid = 0
+    info.uname = info.gname = ""
+    return info.tobuf(tarfile.PAX_FORMAT, "utf-8", "surrogateescape")
 
-    def write(self, data) -> int:
-        self._digest.update(data)
-        return self._file.write(data)
+
+def archive_end(offset: int) -> bytes:
+    """What ``tarfile`` writes when it closes an archive of ``offset`` bytes: two zero blocks, then zeros up to a
+    whole 20-block record (as ``tar -b20``)."""
+    end = offset + 2 * tarfile.BLOCKSIZE
+    return tarfile.NUL * (2 * tarfile.BLOCKSIZE + -end % tarfile.RECORDSIZE)

@@ -32,3 +32,40 @@ def test_thresholds_reach_each_family_as_in_the_config():
     values = resolve("synthetic", "x", sets=["filters.blur.max=0.4", "filters.depth_range.range=[0.5,80]"]).values
     assert filters._thresholds_by_family(values) == {f.NAME: filters.family_thresholds(values, f.NAME)
                                                     for f in filters.CHAIN}
+
+
+any32 = st.floats(width=32) | st.sampled_from([np.nan, np.inf, -np.inf])
+
+
+@given(arrays(np.float32, st.integers(1, 400), elements=any32),
+       st.lists(st.floats(0, 100, allow_nan=False), min_size=1, max_size=4))
+def test_finite_percentiles_equal_numpys_on_the_finite_values(values, q):
+    """The manifest and the depth-range filter count NaN and ±inf instead of removing them: the judge is
+    numpy on ``values[np.isfinite(values)]``; a strided probe (as they pass) gives the same."""
+    from curate.geometry import finite_percentiles
+
+    finite = values[np.isfinite(values)]
+    expected = np.percentile(finite, q).tolist() if finite.size else None
+    assert finite_percentiles(values, q) == expected
+    assert finite_percentiles(np.repeat(values, 3)[::3], q) == expected
+
+
+@given(arrays(np.float32, st.integers(1, 300), elements=any32), st.data())
+def test_order_statistics_are_the_sorted_values_at_their_ranks(values, data):
+    """Any set of ranks, runs of neighbours included (a rank just above a pivot is found by a minimum)."""
+    from curate.geometry import order_statistics
+
+    ranks = sorted(set(data.draw(st.lists(st.integers(0, values.size - 1), min_size=1, max_size=8))))
+    if data.draw(st.booleans()):
+        ranks = sorted(set(ranks) | {r + 1 for r in ranks if r + 1 < values.size})
+    found = order_statistics(values, ranks)
+    ordered = np.sort(values)
+    for rank in ranks:  # equal values are alike: −0 and +0 may come in either order, as from a sort
+        assert found[rank] == ordered[rank] or (np.isnan(found[rank]) and np.isnan(ordered[rank]))
+
+
+def test_finite_percentiles_of_nothing_finite_is_none():
+    from curate.geometry import finite_percentiles
+
+    assert finite_percentiles(np.array([np.nan, np.inf, -np.inf], np.float32), [50]) is None
+    assert finite_percentiles(np.zeros(0, np.float32), [50]) is None

@@ -99,3 +99,30 @@ def test_the_census_is_kept_for_its_map_only_and_never_keeps_the_map_alive():
     del depth
     gc.collect()
     assert gone() is None  # the kept census holds its map by a weak reference
+
+
+# The pose check spells np.allclose out (its overhead was most of a sample's validation); np.allclose is the judge.
+_near = st.floats(-3.0, 3.0, allow_nan=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(_near, min_size=4, max_size=4), st.lists(_near, min_size=9, max_size=9),
+       st.sampled_from([1e-9, 1e-8, 1.0e-5, 2e-5]))
+def test_the_pose_check_accepts_exactly_what_np_allclose_accepts(bottom, rotation_error, scale):
+    from curate.geometry import quaternion_to_matrix
+
+    pose = np.eye(4)
+    pose[:3, :3] = quaternion_to_matrix(0.9, 0.1, -0.3, 0.2) + np.asarray(rotation_error).reshape(3, 3) * scale
+    pose[:3, 3] = [1.0, -2.0, 3.0]
+    pose[3] += np.asarray(bottom) * scale
+    rotation = pose[:3, :3]
+    expected = np.allclose(pose[3], [0, 0, 0, 1]) and np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-5)
+    sample = Sample("test/s/cam/0000", np.zeros((4, 4, 3), np.uint8), np.ones((4, 4), np.float32),
+                    np.array([[4.0, 0, 1.5], [0, 4.0, 1.5], [0, 0, 1]]), "synthetic", True, "test", "s", "indoor",
+                    cam_to_world=pose)
+    try:
+        sample.validate()
+        accepted = True
+    except SampleError:
+        accepted = False
+    assert accepted == expected

@@ -118,3 +118,52 @@ def test_abort_keeps_published_parts_and_removes_the_one_in_progress(tmp_path):
     assert names == [r.name for r in writer.records] and len(names) == len(samples) - 1
     for name in names:
         assert len(list(iter_shard(str(tmp_path / name)))) == 1
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# The writer builds tar headers and the archive's end itself; the judge is Python's tarfile, which it used to call.
+
+def _tarfile_header(name: str, size: int) -> bytes:
+    info = tarfile.TarInfo(name)
+    info.size, info.mtime, info.mode = size, 0, 0o644
+    info.uid = info.gid = 0
+    info.uname = info.gname = ""
+    return info.tobuf(tarfile.PAX_FORMAT, "utf-8", "surrogateescape")
+
+
+@pytest.mark.parametrize("name", ["a", "synthetic/room_0000/cam0/000000.rgb.jpg", "x" * 99, "x" * 100, "x" * 101,
+                                  "y" * 300, "é/1.rgb.jpg", "bad\udcff.meta.json", "~ !\x7f"])
+@pytest.mark.parametrize("size", [0, 1, 511, 512, 513, 123_456_789, 8 ** 11 - 1, 8 ** 11, 2 ** 40])
+def test_member_headers_are_tarfiles_own_bytes(name, size):
+    from sharding.writer import member_header
+
+    assert member_header(name, size) == _tarfile_header(name, size)
+
+
+def test_a_shard_is_what_tarfile_writes_for_the_same_members(tmp_path):
+    """Whole shards, byte for byte, against tarfile's PAX stream writer, at sizes that end on and around its
+    10 KiB records (its closing zeros pad to a whole record)."""
+    import io
+
+    rng = np.random.default_rng(0)
+    for count in (1, 2, 3, 17):
+        members = [[(f"k/{i:03d}.{ext}", rng.integers(0, 256, int(rng.integers(0, 3000)), np.uint8).tobytes())
+                    for ext in ("rgb.jpg", "depth.exr", "meta.json")] for i in range(count)]
+        writer = ShardWriter(str(tmp_path / str(count)), "s", 0, max_bytes=10**9)
+        (tmp_path / str(count)).mkdir()
+        for sample in members:
+            writer.write(sample, source="s", hfov_deg=60.0)
+        record = writer.close()[0]
+        expected = io.BytesIO()
+        with tarfile.open(fileobj=expected, mode="w|", format=tarfile.PAX_FORMAT) as tar:
+            for name, data in (member for sample in members for member in sample):
+                info = tarfile.TarInfo(name)
+                info.size, info.mtime, info.mode, info.uid, info.gid, info.uname, info.gname = (
+                    len(data), 0, 0o644, 0, 0, "", "")
+                tar.addfile(info, io.BytesIO(data))
+        written = (tmp_path / str(count) / record.name).read_bytes()
+        assert written == expected.getvalue()
+        assert record.bytes == len(written) and len(written) % tarfile.RECORDSIZE == 0
+        import hashlib
+
+        assert record.sha256 == hashlib.sha256(written).hexdigest()
