@@ -13,12 +13,13 @@ Two modes (``--mode both`` by default):
   plan, finalize: about a second), the marginal ratio (2N − N) is the per-sample cost a long run pays, and the
   target applies to it.
 
-Rounds alternate between floor and pipeline; the median of each is reported, as samples/s and as the ratio
-floor time / pipeline time, in wall-clock time (the target's measure, on a quiet machine) and in CPU time (user +
-system, of this process or of the child: steadier on a busy one). Target: ≥ 0.8 with the default filters, in both
+Rounds alternate between floor and pipeline; each round's ratio floor time / pipeline time is taken, and the
+median over rounds is reported (with the rounds' range), in wall-clock time (the target's measure, on a quiet
+machine) and in CPU time (user + system, of this process or of the child: steadier on a busy one), beside the
+pipeline's median samples/s. Target: ≥ 0.8 with the default filters, in both
 modes and at every size (issue 19). Scene generation is not counted (it is timed and printed apart).
 
-    python bench/curate_throughput.py [--size 640x480] [--samples 48] [--rounds 5] [--mode task|process|both]
+    python bench/curate_throughput.py [--size 640x480] [--samples 48] [--rounds 7] [--mode task|process|both]
     python bench/curate_throughput.py --size 1920x1280 --samples 24
 """
 
@@ -158,12 +159,15 @@ def process_pipeline(root: str, out: str) -> tuple[float, float]:
 
 
 def report(name: str, n: int, floor: list, pipeline: list, target: float | None) -> bool:
-    """Print samples/s and the floor/pipeline ratios (wall, then CPU); True when the wall ratio meets the target."""
-    (f_wall, f_cpu), (p_wall, p_cpu) = ([statistics.median(t[i] for t in times) for i in (0, 1)]
-                                        for times in (floor, pipeline))
-    ratio = f_wall / p_wall
+    """Print samples/s and the floor/pipeline ratios (wall, its range over the rounds, then CPU); True when the
+    wall ratio meets the target. A ratio is the median of the rounds' own ratios, each of a floor and a pipeline
+    timed one after the other, so a VM whose speed drifts between rounds moves both sides of each alike."""
+    walls = [f[0] / p[0] for f, p in zip(floor, pipeline, strict=True)]
+    cpus = [f[1] / p[1] for f, p in zip(floor, pipeline, strict=True)]
+    ratio = statistics.median(walls)
     verdict = "" if target is None else f"   target ≥ {target:.2f}  {'PASS' if ratio >= target else 'FAIL'}"
-    print(f"{name:44s} {n / p_wall:8.1f} samples/s   ratio {ratio:.2f} (cpu {f_cpu / p_cpu:.2f}){verdict}")
+    print(f"{name:44s} {n / statistics.median(t[0] for t in pipeline):8.1f} samples/s   ratio {ratio:.2f} "
+          f"({min(walls):.2f}–{max(walls):.2f}; cpu {statistics.median(cpus):.2f}){verdict}")
     return target is None or ratio >= target
 
 
@@ -171,13 +175,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--size", default="640x480", help="WIDTHxHEIGHT of every sample")
     parser.add_argument("--samples", type=int, default=48)
-    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--mode", choices=("task", "process", "both"), default="both")
     args = parser.parse_args()
     single_threaded_libraries()  # one worker is one core, as in a worker process
     samples, gen_seconds = generate(args.samples, args.size)
     n = len(samples)
-    print(f"{n} samples at {args.size}, one worker, median of {args.rounds} alternating rounds")
+    print(f"{n} samples at {args.size}, one worker, medians over {args.rounds} alternating rounds")
     print(f"synthetic generation (not counted): {n / gen_seconds:8.1f} samples/s")
     passed = True
     with tempfile.TemporaryDirectory() as directory:

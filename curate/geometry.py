@@ -298,9 +298,11 @@ def interpolate_pose(times: np.ndarray, quaternions: np.ndarray, translations: n
 def percentiles(values: np.ndarray, q: list[float] | tuple[float, ...]) -> list[float]:
     """``np.percentile(values, q)`` (its default ``linear`` method), to the last bit, for finite values, in a
     fraction of its time on the 16k–64k depth probes the filters and the manifest take per sample: the two order
-    statistics around each virtual index ``(n − 1)·q/100`` are selected (`_select`) and interpolated as
-    numpy's ``_lerp`` does (numpy/lib/_function_base_impl.py, ``_QuantileMethods['linear']``, ``_get_indexes``,
-    ``_lerp``), where numpy sorts. NaN in the values goes to numpy itself."""
+    statistics around each virtual index ``(n − 1)·q/100`` are selected one rank at a time (`_select`; numpy's
+    own partition at several ranks at once took twice a sort's time, a sort 1.5× the selections) and interpolated
+    as numpy's ``_lerp`` does (numpy/lib/_function_base_impl.py, ``_QuantileMethods['linear']``,
+    ``_get_indexes``, ``_lerp``). Equal values are alike, so where −0 and +0 meet at a rank either may come
+    back, as from numpy. NaN in the values goes to numpy itself."""
     work = np.array(values, copy=True).ravel()
     fractions = np.true_divide(np.asarray(q, dtype=np.float64), 100).tolist()
     if not work.size or np.isnan(work.max()) or not all(0 <= f <= 1 for f in fractions):
