@@ -4,8 +4,8 @@ Tar members are written deterministically (mtime 0, uid/gid 0, no user names, mo
 same samples always give the same bytes: those Python's ``tarfile`` writes in ``PAX_FORMAT`` stream mode,
 headers and the closing blocks alike, built here directly (`member_header`, `archive_end`): its stream copied
 each shard's bytes over and over (it keeps a 10 KiB window by slicing off what it wrote), and building a
-member's header through `TarInfo` cost more than hashing the member. A shard in progress is ``NAME.tar.tmp``; only a finished shard has the
-``.tar`` name, so a crash never leaves a truncated file that looks complete.
+member's header through `TarInfo` cost more than hashing the member. A shard in progress is ``NAME.tar.tmp``;
+only a finished shard has the ``.tar`` name, so a crash never leaves a truncated file that looks complete.
 """
 
 from __future__ import annotations
