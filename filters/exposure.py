@@ -49,7 +49,7 @@ def score(sample, thresholds: dict) -> dict[str, float]:
     import cv2
 
     probe = every_fourth_pixel(sample.rgb)
-    red, green, blue = cv2.split(probe)  # a channel ≥ 250 is one whose pixel's brightest channel is ≥ 250
+    red, green, blue = cv2.split(probe)  # some channel is ≥ 250 exactly where the brightest one is
     clipped = cv2.threshold(cv2.max(cv2.max(red, green), blue), 249, 255, cv2.THRESH_BINARY)[1]
     histogram = cv2.calcHist([gray], [0], None, [256], [0, 256]).ravel()
     cumulative = np.cumsum(histogram)

@@ -1,3 +1,5 @@
+import hashlib
+import io
 import tarfile
 
 import numpy as np
@@ -143,14 +145,12 @@ def test_member_headers_are_tarfiles_own_bytes(name, size):
 def test_a_shard_is_what_tarfile_writes_for_the_same_members(tmp_path):
     """Whole shards, byte for byte, against tarfile's PAX stream writer, at sizes that end on and around its
     10 KiB records (its closing zeros pad to a whole record)."""
-    import io
-
     rng = np.random.default_rng(0)
     for count in (1, 2, 3, 17):
         members = [[(f"k/{i:03d}.{ext}", rng.integers(0, 256, int(rng.integers(0, 3000)), np.uint8).tobytes())
                     for ext in ("rgb.jpg", "depth.exr", "meta.json")] for i in range(count)]
-        writer = ShardWriter(str(tmp_path / str(count)), "s", 0, max_bytes=10**9)
         (tmp_path / str(count)).mkdir()
+        writer = ShardWriter(str(tmp_path / str(count)), "s", 0, max_bytes=10**9)
         for sample in members:
             writer.write(sample, source="s", hfov_deg=60.0)
         record = writer.close()[0]
@@ -164,6 +164,4 @@ def test_a_shard_is_what_tarfile_writes_for_the_same_members(tmp_path):
         written = (tmp_path / str(count) / record.name).read_bytes()
         assert written == expected.getvalue()
         assert record.bytes == len(written) and len(written) % tarfile.RECORDSIZE == 0
-        import hashlib
-
         assert record.sha256 == hashlib.sha256(written).hexdigest()
