@@ -109,6 +109,9 @@ def _read(root, unit, component, columns, timestamp=None) -> dict:
     return _table(root, unit, component, columns, timestamp).to_pydict()
 
 
+_BLOCK = 8192  # points per block of the per-point arithmetic: its float64 temporaries fit a core's L2 cache
+
+
 def _matrix(values) -> np.ndarray:
     return np.asarray(values, np.float64).reshape(4, 4)
 
@@ -130,20 +133,36 @@ def inclinations(calibration: dict, height: int) -> np.ndarray:
 
 def range_image_points(ranges: np.ndarray, calibration: dict) -> tuple[np.ndarray, np.ndarray]:
     """Vehicle-frame points (N×3) of the returns of an H×W range image, and their flat pixel indices."""
+    pixels = np.flatnonzero(ranges.ravel() > 0)
+    return points_at(ranges, calibration, pixels), pixels
+
+
+def points_at(ranges: np.ndarray, calibration: dict, pixels: np.ndarray) -> np.ndarray:
+    """Vehicle-frame points (N×3) of the returns at the flat, ascending pixel indices ``pixels`` of an H×W range
+    image: extrinsic · [cos i cos az, cos i sin az, sin i] · range (``range_image_utils.compute_range_image_polar``
+    and ``_cartesian``; azimuth from +π at column 0 to −π, less the extrinsic's yaw)."""
     h, w = ranges.shape
     extrinsic = _matrix(calibration["extrinsic.transform"])
     azimuth = ((w - np.arange(w) - 0.5) / w * 2 - 1) * math.pi - math.atan2(extrinsic[1, 0], extrinsic[0, 0])
     inclination = inclinations(calibration, h)
     cos_az, sin_az, cos_i, sin_i = np.cos(azimuth), np.sin(azimuth), np.cos(inclination), np.sin(inclination)
+    across = [rotation[0] * cos_az + rotation[1] * sin_az for rotation in extrinsic[:3, :3]]
+    up = [rotation[2] * sin_i for rotation in extrinsic[:3, :3]]
     flat = ranges.ravel()
-    pixels = np.flatnonzero(flat > 0)
-    r = flat[pixels]
     points = np.empty((len(pixels), 3))
-    for axis in range(3):  # (E · [cos i cos az, cos i sin az, sin i]) per pixel, then × range + translation
-        rotation = extrinsic[axis, :3]
-        direction = np.outer(cos_i, rotation[0] * cos_az + rotation[1] * sin_az) + (rotation[2] * sin_i)[:, None]
-        points[:, axis] = direction.ravel()[pixels] * r + extrinsic[axis, 3]
-    return points, pixels
+    for start in range(0, len(pixels), _BLOCK):  # per pixel: cos i · (E₀ cos az + E₁ sin az) + E₂ sin i, × range + t
+        part = pixels[start:start + _BLOCK]
+        row = part // w
+        column = part - row * w
+        r, cos_row, block = flat[part], cos_i[row], points[start:start + _BLOCK]
+        for axis in range(3):
+            block[:, axis] = (cos_row * across[axis][column] + up[axis][row]) * r + extrinsic[axis, 3]
+    return points
+
+
+def _columns(pixels: np.ndarray, w: int) -> np.ndarray:
+    """The columns of flat pixel indices of a W-wide image (a remainder by division: numpy's int64 % is 4× slower)."""
+    return pixels - pixels // w * w
 
 
 def apply_pixel_poses(points: np.ndarray, pixels: np.ndarray, pixel_pose: np.ndarray, world_from_vehicle):
@@ -153,21 +172,27 @@ def apply_pixel_poses(points: np.ndarray, pixels: np.ndarray, pixel_pose: np.nda
     ``pixel_pose`` is [H, W, 6] (roll, pitch, yaw, x, y, z); when every row holds the same poses (the TOP lidar's
     beams fire together, so its pose changes with the column) the 3×4 transforms are computed once per column."""
     w = pixel_pose.shape[1]
-    per_column = np.array_equal(pixel_pose, np.broadcast_to(pixel_pose[:1], pixel_pose.shape))
-    poses, index = (pixel_pose[0], pixels % w) if per_column else (pixel_pose.reshape(-1, 6)[pixels], slice(None))
+    # every row equal to the first, checked 8 rows at a time (no 10⁶-element temporary; stops at the first that differs)
+    per_column = all((pixel_pose[i:i + 8] == pixel_pose[0]).all() for i in range(1, len(pixel_pose), 8))
+    poses = pixel_pose[0] if per_column else np.take(pixel_pose.reshape(-1, 6), pixels, axis=0)
     roll, pitch, yaw, tx, ty, tz = np.ascontiguousarray(poses.T)
     cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
     rotation = ((cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr),
                 (sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr),
                 (-sp, cp * sr, cp * cr))
     inverse = np.linalg.inv(world_from_vehicle)
-    # rows of world_from_vehicle⁻¹ · [R | t], one 12-vector per pose, then one per point
-    combined = np.stack([sum(inverse[i, k] * rotation[k][j] for k in range(3)) for i in range(3) for j in range(3)]
-                        + [inverse[i, 0] * tx + inverse[i, 1] * ty + inverse[i, 2] * tz + inverse[i, 3]
-                           for i in range(3)])[:, index]
-    x, y, z = np.ascontiguousarray(points.T)
-    return np.stack([combined[3 * i] * x + combined[3 * i + 1] * y + combined[3 * i + 2] * z + combined[9 + i]
-                     for i in range(3)], axis=1)
+    # rows of world_from_vehicle⁻¹ · [R | t], one 12-vector per pose
+    table = np.stack([sum(inverse[i, k] * rotation[k][j] for k in range(3)) for i in range(3) for j in range(3)]
+                     + [inverse[i, 0] * tx + inverse[i, 1] * ty + inverse[i, 2] * tz + inverse[i, 3]
+                        for i in range(3)], axis=1)
+    out = np.empty((len(points), 3))
+    for start in range(0, len(points), _BLOCK):  # blocks whose temporaries stay in the cache
+        part = slice(start, start + _BLOCK)
+        c = (np.take(table, _columns(pixels[part], w), axis=0) if per_column else table[part]).T
+        x, y, z = points[part].T
+        for i in range(3):
+            out[part, i] = c[3 * i] * x + c[3 * i + 1] * y + c[3 * i + 2] * z + c[9 + i]
+    return out
 
 
 # ------------------------------------------------------------------------------------- Waymo's camera model
@@ -199,25 +224,30 @@ class Exposure(NamedTuple):
     readout_done_time: float
 
 
-def image_to_direction(u_d, v_d, intrinsic: np.ndarray):
+def image_to_direction(u_d: float, v_d: float, intrinsic: np.ndarray) -> tuple[float, float]:
     """Waymo image coordinates → undistorted normalised direction (u_n, v_n) (``camera_model.cc``
     ``ImageToDirection`` + ``IterateUndistortion``: fixed point, at most 20 steps, stops below 1e-12 / (f_u² + f_v²)
-    in normalised units)."""
+    in normalised units). Scalar, as there: it is needed for two points per image."""
     f_u, f_v, c_u, c_v, k1, k2, p1, p2, k3 = (float(x) for x in intrinsic)
-    u_nd, v_nd = (u_d - c_u) / f_u, (v_d - c_v) / f_v
-    u, v = np.array(u_nd, np.float64), np.array(v_nd, np.float64)
-    moving = np.ones(u.shape, bool)
+    u_nd, v_nd = (float(u_d) - c_u) / f_u, (float(v_d) - c_v) / f_v
+    u, v = u_nd, v_nd
+    tolerance = 1e-12 / (f_u * f_u + f_v * f_v)
     for _ in range(20):
         r2 = u * u + v * v
         radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
         u_new = (u_nd - (2.0 * p1 * u * v + p2 * (r2 + 2.0 * u * u))) / radial
         v_new = (v_nd - (2.0 * p2 * u * v + p1 * (r2 + 2.0 * v * v))) / radial
-        step = (u_new - u) ** 2 + (v_new - v) ** 2
-        u, v = np.where(moving, u_new, u), np.where(moving, v_new, v)
-        moving &= step >= 1e-12 / (f_u * f_u + f_v * f_v)
-        if not moving.any():
+        du, dv = u_new - u, v_new - v
+        u, v = u_new, v_new
+        if du * du + dv * dv < tolerance:
             break
     return u, v
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of two 3-vectors, the same operations on floats (np.cross costs ~60 µs a call)."""
+    (a0, a1, a2), (b0, b1, b2) = a.tolist(), b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def pixel_time(readout: int, exposure: Exposure, width: int, height: int, x: float, y: float) -> float:
@@ -253,15 +283,15 @@ def prepare_readout(calibration: Calibration, exposure: Exposure) -> Readout:
     c_u, c_v = float(calibration.intrinsic[2]), float(calibration.intrinsic[3])
     horizontal = calibration.readout in (LEFT_TO_RIGHT, RIGHT_TO_LEFT)
     if horizontal:
-        (first, last), _ = image_to_direction(np.array([0.0, w]), np.array([0.5 * h, 0.5 * h]), calibration.intrinsic)
+        first, last = (image_to_direction(x, 0.5 * h, calibration.intrinsic)[0] for x in (0.0, w))
     else:
-        _, (first, last) = image_to_direction(np.array([0.5 * w, 0.5 * w]), np.array([0.0, h]), calibration.intrinsic)
+        first, last = (image_to_direction(0.5 * w, y, calibration.intrinsic)[1] for y in (0.0, h))
     readout_time = exposure.readout_done_time - exposure.trigger_time - exposure.shutter
     sign = -1.0 if calibration.readout in (RIGHT_TO_LEFT, BOTTOM_TO_TOP) else 1.0
     world_from_vehicle = exposure.pose[:3, :3]
     vehicle_from_camera = calibration.extrinsic[:3, :3]
     lever_arm = world_from_vehicle @ calibration.extrinsic[:3, 3]
-    camera_velocity_world = exposure.linear_velocity + np.cross(world_from_vehicle @ exposure.angular_velocity,
+    camera_velocity_world = exposure.linear_velocity + _cross(world_from_vehicle @ exposure.angular_velocity,
                                                                 lever_arm)
     camera0_from_world = (world_from_vehicle @ vehicle_from_camera).T
     return Readout(horizontal=horizontal, time_factor=sign * readout_time / float(last - first),
@@ -291,19 +321,19 @@ def capture_depth(points: np.ndarray, calibration: Calibration, exposure: Exposu
     horizontal, factor, offset = readout.horizontal, f32(readout.time_factor), f32(readout.pose_offset)
     v0, v1, v2 = readout.velocity.astype(f32)
     w0, w1, w2 = readout.omega.astype(f32)
-    c0, c1, c2 = np.cross(readout.omega, readout.velocity).astype(f32)
+    c0, c1, c2 = _cross(readout.omega, readout.velocity).astype(f32)
     vk, ck = (v1, c1) if horizontal else (v2, c2)  # along the readout: y (horizontal) or z
     # x(t) = a − t·b + t²·c per component, as 1-D arrays (N×3 temporaries fall out of the caches)
     a0, a1, a2 = (np.ascontiguousarray(points[:, i], dtype=f32) for i in range(3))
     b0, b1, b2 = v0 + w1 * a2 - w2 * a1, v1 + w2 * a0 - w0 * a2, v2 + w0 * a1 - w1 * a0
     n = len(points)
     t, residual, valid = np.zeros(n, f32), np.zeros(n, f32), np.ones(n, bool)
-    active = np.arange(n)
+    active = None  # the points still iterating; None while that is all of them (no gathers, no scatters)
     rows = (a0, a1, a2, b0, b1, b2)
     with np.errstate(divide="ignore", invalid="ignore"):
-        for step in range(4):
-            p0, p1, p2, q0, q1, q2 = rows if step == 0 else (r_[active] for r_ in rows)
-            ta = t[active]
+        for _ in range(4):
+            p0, p1, p2, q0, q1, q2 = rows if active is None else (r_[active] for r_ in rows)
+            ta = t if active is None else t[active]
             x0, x1, x2 = p0 + ta * (ta * c0 - q0), p1 + ta * (ta * c1 - q1), p2 + ta * (ta * c2 - q2)
             in_front = x0 > 0
             inverse = f32(1.0) / x0
@@ -312,11 +342,17 @@ def capture_depth(points: np.ndarray, calibration: Calibration, exposure: Exposu
             # J = −(I − t[ω]×)·v − [ω]×·x(t): its components 0 and k
             j0 = ta * c0 - v0 - (w1 * x2 - w2 * x1)
             jk = ta * ck - vk - ((w2 * x0 - w0 * x2) if horizontal else (w0 * x1 - w1 * x0))
-            t[active] = ta - r / (f32(1.0) - factor * inverse * (s * j0 - jk))
-            residual[active] = r
-            valid[active[~in_front]] = False
-            active = active[in_front & (np.abs(r) > 1e-5)]
-            if not active.size:
+            stepped = ta - r / (f32(1.0) - factor * inverse * (s * j0 - jk))
+            going = in_front & (np.abs(r) > 1e-5)
+            if active is None:
+                t, residual = stepped, r
+                valid &= in_front
+                active = None if going.all() else np.flatnonzero(going)
+            else:
+                t[active], residual[active] = stepped, r
+                valid[active[~in_front]] = False
+                active = active[going]
+            if active is not None and not active.size:
                 break
         depth = a0 + t * (t * c0 - b0)
     valid &= (np.abs(residual) <= 0.1) & (depth > 0)
@@ -401,23 +437,31 @@ def frame_points(root: str, unit: str, segment: Segment, t: int, returns: list[i
 def seen_points(ranges: np.ndarray, shipped: np.ndarray, calibration: dict):
     """The returns of a range image that some camera sees (about half: the cameras cover the front and sides):
     their vehicle-frame points, flat pixel indices and shipped [camera, x, y, camera, x, y] rows."""
-    seen = (shipped[..., 0] > 0) | (shipped[..., 3] > 0)
-    points, pixels = range_image_points(np.where(seen, ranges, 0.0), calibration)
-    return points, pixels, shipped.reshape(-1, 6)[pixels]
+    seen = np.fmax(shipped[..., 0], shipped[..., 3]) > 0  # either camera id > 0 (fmax passes a NaN over)
+    pixels = np.flatnonzero(seen & (ranges > 0))
+    return points_at(ranges, calibration, pixels), pixels, np.take(shipped.reshape(-1, 6), pixels, axis=0)
 
 
 def by_camera(points_and_projections) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Vehicle-frame points with their shipped (x, y) pixel indices, grouped by the camera they project into
-    (each point can project into two cameras)."""
+    (each point can project into two cameras). A camera's rows come part by part, and within a part its first
+    projections' rows, then its second projections', each in point order; cameras come in the order they first
+    appear (a part's first projections before its second)."""
     grouped: dict[int, list] = {}
     for points, proj in points_and_projections:
-        for slot in (0, 3):
-            ids = proj[:, slot].astype(np.int8)
-            for camera in CAMERAS.values():
-                rows = np.flatnonzero(ids == camera)
-                if rows.size:
-                    grouped.setdefault(camera, []).append((points[rows], proj[rows, slot + 1], proj[rows, slot + 2]))
-    return {c: tuple(np.concatenate([part[i] for part in parts]) for i in range(3)) for c, parts in grouped.items()}
+        n = len(points)
+        ids = np.concatenate([proj[:, 0].astype(np.int8), proj[:, 3].astype(np.int8)])
+        order = np.argsort(ids, kind="stable")  # per camera: first projections, then second, each ascending
+        bounds = np.searchsorted(ids[order], [(c, c + 1) for c in CAMERAS.values()])
+        found = [(camera, order[lo:hi]) for camera, (lo, hi) in zip(CAMERAS.values(), bounds, strict=True) if hi > lo]
+        flat = proj.reshape(-1)
+        for camera, rows in sorted(found, key=lambda item: bool(item[1][0] >= n)):
+            second = rows >= n
+            point = rows - n * second
+            x = point * 6 + 1 + 3 * second  # the flat index of its x in proj: column 1, or 4 for a second projection
+            grouped.setdefault(camera, []).append((np.take(points, point, axis=0), flat[x], flat[x + 1]))
+    return {c: tuple(parts[0][i] if len(parts) == 1 else np.concatenate([part[i] for part in parts])
+                     for i in range(3)) for c, parts in grouped.items()}
 
 
 def camera_depth(grouped: dict, camera: int, calibration: Calibration, exposure: Exposure,

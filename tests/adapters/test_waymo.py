@@ -410,3 +410,53 @@ def test_curate_sources_states_the_corrected_conventions():
     assert "K = (f_u, f_v, c_u - 0.5, c_v - 0.5)" in facts("waymo") and "capture-time depth" in facts("waymo")
     assert "lidar_pose return 1 for both" in facts("waymo")
     assert "within 51 ms" in facts("argoverse2") and "argoverse2.max_sweep_offset_ms=51.0" in facts("argoverse2")
+
+
+def test_pixel_poses_that_differ_by_row_move_each_return_by_its_own_pixels_pose():
+    """A lidar whose beams do not fire together: every pixel its own pose (range_image_utils.py:360-369, per pixel),
+    turning about all three axes and moving along all three, then the frame's world_from_vehicle⁻¹."""
+    rng = np.random.default_rng(5)
+    h, w = 12, 40
+    ranges = rng.uniform(3.0, 50.0, (h, w))
+    ranges[rng.random((h, w)) < 0.3] = -1.0
+    extrinsic = spec.rigid(spec.rotation_from_rpy(0.02, -0.03, 0.4), [1.4, 0.1, 2.1])
+    inclination = np.linspace(-0.3, 0.05, h)
+    calibration = {"extrinsic.transform": extrinsic.ravel(), "beam_inclination.values": inclination}
+    rpy = np.stack(np.meshgrid(np.linspace(-0.02, 0.03, w), np.linspace(0.0, 0.01, h)), -1) @ rng.normal(0, 1, (2, 3))
+    xyz = np.stack(np.meshgrid(np.linspace(0, 1.5, w), np.linspace(0, 0.2, h)), -1) @ rng.normal(0, 1, (2, 3))
+    pixel_pose = np.concatenate([rpy, xyz + [100.0, -40.0, 3.0]], -1)
+    assert not np.array_equal(pixel_pose[0], pixel_pose[1])  # rows differ: no per-column shortcut applies
+    frame_pose = spec.rigid(spec.rotation_from_rpy(0.01, 0.02, 0.3), [100.5, -40.2, 3.1])
+    points, pixels = waymo.range_image_points(ranges, calibration)
+    moved = waymo.apply_pixel_poses(points, pixels, pixel_pose, frame_pose)
+    vehicle = spec.range_image_to_vehicle(ranges, extrinsic, inclination[::-1]).reshape(-1, 3)[pixels]
+    poses = pixel_pose.reshape(-1, 6)[pixels]
+    world = np.stack([spec.rotation_from_rpy(*p[:3]) @ v + p[3:] for p, v in zip(poses, vehicle, strict=True)])
+    expected = (world - frame_pose[:3, 3]) @ frame_pose[:3, :3]
+    assert len(pixels) == int((ranges > 0).sum())
+    np.testing.assert_allclose(moved, expected, atol=1e-9)
+
+
+def test_by_camera_groups_both_projections_of_every_part_in_order():
+    """Each seen return carries [camera, x, y, camera, x, y] (lidar_camera_projection: up to two cameras); a camera's
+    group holds, part after part, the points whose first projection is it, then those whose second is it."""
+    rng = np.random.default_rng(6)
+    parts = []
+    for n in (50, 30):
+        points = rng.normal(0, 10, (n, 3))
+        proj = np.zeros((n, 6))
+        proj[:, 0], proj[:, 3] = rng.integers(0, 6, n), rng.integers(0, 6, n)
+        proj[:, [1, 2, 4, 5]] = rng.integers(0, 1920, (n, 4))
+        parts.append((points, proj))
+    grouped = waymo.by_camera(parts)
+    expected = {}
+    for points, proj in parts:
+        for slot in (0, 3):
+            for i in range(len(points)):
+                if proj[i, slot] in waymo.CAMERAS.values():
+                    expected.setdefault(int(proj[i, slot]), []).append((*points[i], proj[i, slot + 1],
+                                                                         proj[i, slot + 2]))
+    assert sorted(grouped) == sorted(expected)
+    for camera, rows in expected.items():
+        got_points, x, y = grouped[camera]
+        np.testing.assert_array_equal(np.column_stack([got_points, x, y]), np.array(rows))
