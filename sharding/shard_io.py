@@ -208,13 +208,29 @@ def _remove_if_unheld(path: str) -> bool:
     return True
 
 
+def shard_options(storage_options: dict | None) -> dict:
+    """S3 storage options for reading shards whose every sample is checked against its own crc32: botocore is told
+    not to validate a GET's whole-object checksum as well (``response_checksum_validation = "when_required"``,
+    unless the options say otherwise). That validation is a CRC32 of the whole body in Python's ``binascii``:
+    about a third of the CPU time of fetching a shard (8 of 26 ms for 8 MB on a 2-core VM), on the cores that
+    decode."""
+    options = dict(storage_options or {})
+    config = dict(options.get("config_kwargs") or {})
+    config.setdefault("response_checksum_validation", "when_required")
+    options["config_kwargs"] = config
+    return options
+
+
 class ShardReader:
     """One process's reads of a catalogue's shards (see the module docstring). Not shared across processes."""
 
     def __init__(self, catalogue: Catalogue, *, max_open: int, prefetch: int, cache_dir: str, cache_bytes: int,
-                 storage_options: dict | None = None) -> None:
+                 storage_options: dict | None = None, checked: bool = False) -> None:
+        """``checked``: the caller checks every sample it reads against its crc32 (`Stream` with ``verify``), so
+        a whole-shard download need not be checksummed again in transit (see `shard_options`)."""
         self.catalogue, self.max_open, self.prefetch = catalogue, max_open, prefetch
         self.cache_dir, self.cache_bytes, self.storage_options = cache_dir, cache_bytes, storage_options
+        self.checked = checked
         self.pid = os.getpid()
         self.stats: Counter = Counter()
         self._stats_lock = threading.Lock()
@@ -236,7 +252,10 @@ class ShardReader:
         if run not in self._runs:
             from fsspec.implementations.local import LocalFileSystem
 
-            fs, root = filesystem(self.catalogue.run_roots[run], self.storage_options)
+            url = self.catalogue.run_roots[run]
+            s3 = url.startswith(("s3://", "s3a://"))
+            fs, root = filesystem(url, shard_options(self.storage_options) if self.checked and s3 else
+                                  self.storage_options)
             self._runs[run] = (fs, root, isinstance(fs, LocalFileSystem))
         return self._runs[run]
 

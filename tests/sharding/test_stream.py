@@ -410,6 +410,24 @@ def test_a_run_on_s3_streams_like_the_local_one_fetching_each_shard_once(s3, man
     assert {os.path.basename(e["shard"]) for e in gone.errors} == {os.path.basename(victim)}
 
 
+def test_shards_whose_samples_are_crc_checked_are_not_checksummed_again_in_transit(s3, many_shards, tmp_path):
+    """botocore validates a whole GET's CRC32 in Python (a third of a shard fetch's CPU): skipped where the stream
+    checks every sample's own crc32, kept where it does not, and the user's own setting always wins."""
+    env, fs = s3
+    fs.put(many_shards + "/", "curate-test/RUN/", recursive=True)
+    local = [s["key"] for s in Stream([many_shards], seed=1)]
+
+    def validation(tag, **kw):
+        stream = Stream(["s3://curate-test/RUN"], seed=1, cache_dir=str(tmp_path / tag), **kw)
+        assert [s["key"] for s in stream] == local and stream.io_stats()["fetches"] == 9
+        return stream._reader()._run(0)[0].s3.meta.config.response_checksum_validation
+
+    assert validation("checked", storage_options=s3_options(env)) == "when_required"
+    assert validation("unchecked", storage_options=s3_options(env), verify=False) == "when_supported"
+    theirs = {**s3_options(env), "config_kwargs": {"response_checksum_validation": "when_supported"}}
+    assert validation("theirs", storage_options=theirs) == "when_supported"
+
+
 def test_torch_stream_with_two_dataloader_workers_reads_s3(s3, many_shards, tmp_path):
     torch = pytest.importorskip("torch")
     from sharding.torch_stream import TorchStream
