@@ -16,8 +16,9 @@ DataLoader workers; bytes read ÷ bytes needed per epoch (≤ 1.05); TorchStream
 locally (≥ 1.0); catalogue requests per run (constant: ≤ 4); over ``--handle-shards`` (64) shards: open shard
 handles ≤ ``max_open`` and the cache never above ``cache_bytes``. Also printed: requests per sample, webdataset's
 figures, how long 2 workers take to their first batch locally and on S3 and the S3 ÷ local rate after it (an
-epoch here is seconds long, so the start weighs as it never does at 10 M samples), peak RSS per DataLoader worker,
-and the order's locality (neighbouring samples from one scene, scenes per batch) for several ``block_bytes`` (in
+epoch here is seconds long, so the start weighs as it never does at 10 M samples), the reading process's CPU per MB
+of whole-shard downloads with and without botocore's CRC32 of the body, peak RSS per DataLoader worker, and the
+order's locality (neighbouring samples from one scene, scenes per batch) for several ``block_bytes`` (in
 shards' worth) against the full shuffle.
 
 Mosaic Streaming and LitData are not run: ``pip install mosaicml-streaming`` would downgrade the shared
@@ -54,7 +55,7 @@ from curate.export import export  # noqa: E402
 from curate.run import run  # noqa: E402
 from sharding.augment import Augment, crop_resize  # noqa: E402
 from sharding.index import read_index  # noqa: E402
-from sharding.shard_io import ShardCache  # noqa: E402
+from sharding.shard_io import ShardCache, shard_options  # noqa: E402
 from sharding.stream import Stream  # noqa: E402
 
 AUGMENT = Augment(512, 384, fov_scale=(0.8, 1.0), aspect_jitter=(1.0, 1.0), colour=0, blur_prob=0, jpeg_prob=0)
@@ -471,10 +472,36 @@ def report_s3(run_dir: str, args, store, rates, traffic, ratio, memory: str) -> 
     waits = statistics.median(s["waits"] for s in STALLS)
     print(f"  Stream, one process: the decode loop waited for a fetch {waits:g} time(s) per epoch, "
           f"{statistics.median(s['wait_ms'] for s in STALLS):g} ms in all (median)")
+    report_fetch_cpu(store, run_dir, os.path.dirname(memory))
     for name in sorted(os.listdir(memory)):
         figures = json.load(open(os.path.join(memory, name)))
         print(f"  {name[:-5]} (S3, 2 workers): peak RSS {figures['peak_rss_mb']:.0f} MB, private at its end "
               f"{figures['private_mb']:.0f} MB")
+
+
+def report_fetch_cpu(store, run_dir: str, work: str, rounds: int = 3) -> None:
+    """CPU time of this process per MB of whole-shard downloads (``fs.get_file``, as the Stream's prefetch threads
+    fetch), with botocore's whole-body CRC32 check (the options as given) and without it (`shard_options`, what a
+    Stream that checks every sample's crc32 uses); each filesystem is made and warmed by one fetch first."""
+    import fsspec
+
+    names = shard_names(run_dir)
+    megabytes = sum(os.path.getsize(os.path.join(run_dir, "shards", n)) for n in names) / 2**20
+    cpu = {"kept": [], "skipped": []}
+    systems = {"kept": store.storage_options(), "skipped": shard_options(store.storage_options())}
+    systems = {k: fsspec.filesystem("s3", skip_instance_cache=True, **o) for k, o in systems.items()}
+    target = os.path.join(tempfile.mkdtemp(dir=work), "shard")
+    for fs in systems.values():
+        fs.get_file(f"{BUCKET}/RUN/shards/{names[0]}", target)
+    for _ in range(rounds):
+        for key, fs in systems.items():
+            started = cpu_seconds()
+            for name in names:
+                fs.get_file(f"{BUCKET}/RUN/shards/{name}", target)
+            cpu[key].append((cpu_seconds() - started) * 1000 / megabytes)
+    kept, skipped = statistics.median(cpu["kept"]), statistics.median(cpu["skipped"])
+    print(f"  whole-shard fetch CPU in the reading process: {skipped:.2f} ms/MB without botocore's CRC32 of the "
+          f"body (the Stream's, its samples crc32-checked), {kept:.2f} ms/MB with it ({skipped / kept:.2f}×)")
 
 
 def report_handles(runs: list[str], where: str, work: str, storage_options: dict | None = None) -> None:

@@ -212,8 +212,8 @@ def shard_options(storage_options: dict | None) -> dict:
     """S3 storage options for reading shards whose every sample is checked against its own crc32: botocore is told
     not to validate a GET's whole-object checksum as well (``response_checksum_validation = "when_required"``,
     unless the options say otherwise). That validation is a CRC32 of the whole body in Python's ``binascii``:
-    about a third of the CPU time of fetching a shard (8 of 26 ms for 8 MB on a 2-core VM), on the cores that
-    decode."""
+    a quarter to a third of the CPU time of fetching a shard on a 2-core VM (8 of 26 ms for an 8 MB shard;
+    `bench/loader_throughput.py` prints it per MB), on the cores that decode."""
     options = dict(storage_options or {})
     config = dict(options.get("config_kwargs") or {})
     config.setdefault("response_checksum_validation", "when_required")
