@@ -539,7 +539,8 @@ class Stream:
             o = self.options
             self._io = ShardReader(self.catalogue, max_open=o.max_open, prefetch=o.prefetch,
                                    cache_dir=o.cache_directory(), cache_bytes=o.cache_bytes,
-                                   storage_options=self.storage_options, checked=o.verify)
+                                   storage_options=self.storage_options,
+                                   checked=o.verify and not (self.catalogue.crc32 == NO_CRC).any())
         return self._io
 
     def _sample(self, row: int, position: int) -> dict | None:

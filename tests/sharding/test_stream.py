@@ -8,6 +8,7 @@ import pytest
 
 from manifests.read import read_manifests
 from sharding.augment import Augment
+from sharding.catalogue import NO_CRC
 from sharding.format import ShardFormatError
 from sharding.shard_io import ShardCache
 from sharding.stream import Schedule, Stream, StreamError, StreamOptions
@@ -411,19 +412,25 @@ def test_a_run_on_s3_streams_like_the_local_one_fetching_each_shard_once(s3, man
 
 
 def test_shards_whose_samples_are_crc_checked_are_not_checksummed_again_in_transit(s3, many_shards, tmp_path):
-    """botocore validates a whole GET's CRC32 in Python (a third of a shard fetch's CPU): skipped where the stream
-    checks every sample's own crc32, kept where it does not, and the user's own setting always wins."""
+    """botocore validates a whole GET's CRC32 in Python (a quarter to a third of a shard fetch's CPU): skipped
+    where the stream checks every sample's own crc32, kept where it does not (``verify`` off, or a sample whose
+    crc32 is unknown), and the user's own setting always wins."""
     env, fs = s3
     fs.put(many_shards + "/", "curate-test/RUN/", recursive=True)
     local = [s["key"] for s in Stream([many_shards], seed=1)]
 
-    def validation(tag, **kw):
+    def validation(tag, unknown_crc=False, **kw):
         stream = Stream(["s3://curate-test/RUN"], seed=1, cache_dir=str(tmp_path / tag), **kw)
+        if unknown_crc:
+            crc32 = stream.catalogue.crc32.copy()
+            crc32[5] = NO_CRC  # a row whose crc32 its run did not record: that sample goes unchecked
+            stream.catalogue.crc32 = crc32
         assert [s["key"] for s in stream] == local and stream.io_stats()["fetches"] == 9
         return stream._reader()._run(0)[0].s3.meta.config.response_checksum_validation
 
     assert validation("checked", storage_options=s3_options(env)) == "when_required"
     assert validation("unchecked", storage_options=s3_options(env), verify=False) == "when_supported"
+    assert validation("unknown", storage_options=s3_options(env), unknown_crc=True) == "when_supported"
     theirs = {**s3_options(env), "config_kwargs": {"response_checksum_validation": "when_supported"}}
     assert validation("theirs", storage_options=theirs) == "when_supported"
 
