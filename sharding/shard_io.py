@@ -14,7 +14,8 @@ first need them (`ShardReader.want`), into the cache directory; samples are then
 byte is fetched once per epoch per cache directory. At most ``max_open`` shards are held per process: the ones
 being read and the next ones fetched. A shard outside that window (more live shards than ``max_open``, or a
 sample read outside the schedule by ``Stream.read_row``), and a shard that the cache has no room for, is read by
-one ranged request per sample instead, never by a read-ahead that re-fetches the rest of the shard.
+one ranged request per sample instead, never by a read-ahead that re-fetches the rest of the shard. When the
+reader's caller checks every sample's crc32, botocore does not also check each whole shard's (`shard_options`).
 
 **The cache** (`ShardCache`) is shared by every process that names the same directory (the DataLoader workers of
 a rank, the ranks of a node): a shard is downloaded once, by the first process that claims it, and read by all.
