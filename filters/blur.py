@@ -43,16 +43,21 @@ THRESHOLDS = {
 H_SIZE = 11
 
 
-def crete_blur(gray: np.ndarray, h_size: int = H_SIZE) -> list[float]:
-    """Blur effect along rows (axis 0) and columns (axis 1) of a grey image; NaN where there is no gradient."""
+def crete_blur(gray: np.ndarray, h_size: int = H_SIZE, gradients: tuple | None = None) -> list[float]:
+    """Blur effect along rows (axis 0) and columns (axis 1) of a grey image; NaN where there is no gradient.
+
+    The sharp gradient is the uint8 image's 3×3 Sobel in int16 (``gradients`` = `cv2.spatialGradient`'s (∂x, ∂y)
+    if the caller has them): whole numbers, the float32 Sobel's own inside the border rows and columns that the
+    sums leave out, at a fifth of its cost. The re-blurred image's is a float32 Sobel, as skimage takes it."""
     import cv2
 
     image = gray.astype(np.float32)
+    gx, gy = cv2.spatialGradient(gray) if gradients is None else gradients
     values = []
     for axis in (0, 1):
         dx, dy = (0, 1) if axis == 0 else (1, 0)
         blurred = box_blur(image, np.ones((h_size, 1) if axis == 0 else (1, h_size), np.float32))
-        sharp = np.abs(cv2.Sobel(image, cv2.CV_32F, dx, dy, ksize=3, borderType=cv2.BORDER_REFLECT))
+        sharp = np.abs(gy if axis == 0 else gx).astype(np.float32)  # |Sobel| ≤ 1020: no int16 overflow
         reblurred = np.abs(cv2.Sobel(blurred, cv2.CV_32F, dx, dy, ksize=3, borderType=cv2.BORDER_REFLECT))
         lost = cv2.max(cv2.subtract(sharp, reblurred), 0.0)
         m1 = cv2.sumElems(sharp[2:-1, 2:-1])[0]  # skimage leaves out the same border rows and columns
@@ -84,8 +89,9 @@ def rotated_centre(gray: np.ndarray, degrees: float = 45.0) -> np.ndarray:
     return cv2.warpAffine(gray, matrix, (max(w // 2, 1), max(h // 2, 1)), flags=cv2.INTER_LINEAR)
 
 
-def depth_edge_sharpness(gray: np.ndarray, depth: np.ndarray) -> tuple[float, int]:
-    """(90th percentile of |∇I| / local range on textured depth edges, number of such pixels)."""
+def depth_edge_sharpness(gray: np.ndarray, depth: np.ndarray, gradients: tuple | None = None) -> tuple[float, int]:
+    """(90th percentile of |∇I| / local range on textured depth edges, number of such pixels); ``gradients``: the
+    grey image's `cv2.spatialGradient` (the int16 3×3 Sobel, OpenCV's default border), if at hand."""
     import cv2
 
     h, w = gray.shape
@@ -100,8 +106,8 @@ def depth_edge_sharpness(gray: np.ndarray, depth: np.ndarray) -> tuple[float, in
     count = int(where.size)
     if count == 0:
         return math.nan, 0
-    gx = cv2.Sobel(gray, cv2.CV_16S, 1, 0, ksize=3).ravel().take(where).astype(np.float32)
-    gy = cv2.Sobel(gray, cv2.CV_16S, 0, 1, ksize=3).ravel().take(where).astype(np.float32)
+    gx, gy = cv2.spatialGradient(gray) if gradients is None else gradients
+    gx, gy = (g.ravel().take(where).astype(np.float32) for g in (gx, gy))
     # Sobel of uint8 gives integers, so gx² + gy² (< 2²⁴) is exact in float32 and its square root correctly
     # rounded. cv2.magnitude is not: its SIMD square root is approximate and which elements get it depends on
     # where the output buffer happens to lie, so the same image scored differently from run to run (issue 16).
@@ -129,10 +135,13 @@ def score(sample, thresholds: dict) -> dict[str, float]:
     nan = {"b4": math.nan, "spread": math.nan, "edge_sharpness": math.nan, "edge_pixels": 0.0}
     if min(gray.shape) < 16:
         return nan
-    directions = crete_blur(gray) + crete_blur(rotated_centre(gray))
+    import cv2
+
+    gradients = cv2.spatialGradient(gray)  # shared by the re-blur ratio and the edge vote
+    directions = crete_blur(gray, gradients=gradients) + crete_blur(rotated_centre(gray))
     if any(math.isnan(v) for v in directions):
         return nan
-    sharpness, count = depth_edge_sharpness(gray, sample.depth)
+    sharpness, count = depth_edge_sharpness(gray, sample.depth, gradients)
     return {"b4": max(directions), "spread": max(directions) - min(directions),
             "edge_sharpness": sharpness, "edge_pixels": float(count)}
 
