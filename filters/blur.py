@@ -48,7 +48,7 @@ def crete_blur(gray: np.ndarray, h_size: int = H_SIZE, gradients: tuple | None =
 
     The sharp gradient is the uint8 image's 3×3 Sobel in int16 (``gradients`` = `cv2.spatialGradient`'s (∂x, ∂y)
     if the caller has them): whole numbers, the float32 Sobel's own inside the border rows and columns that the
-    sums leave out, at a fifth of its cost. The re-blurred image's is a float32 Sobel, as skimage takes it."""
+    sums leave out, for less than half its cost. The re-blurred image's is a float32 Sobel, as skimage takes it."""
     import cv2
 
     image = gray.astype(np.float32)
