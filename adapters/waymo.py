@@ -139,8 +139,8 @@ def range_image_points(ranges: np.ndarray, calibration: dict) -> tuple[np.ndarra
 
 def points_at(ranges: np.ndarray, calibration: dict, pixels: np.ndarray) -> np.ndarray:
     """Vehicle-frame points (N×3) of the returns at the flat, ascending pixel indices ``pixels`` of an H×W range
-    image: extrinsic · [cos i cos az, cos i sin az, sin i] · range (``range_image_utils.compute_range_image_polar``
-    and ``_cartesian``; azimuth from +π at column 0 to −π, less the extrinsic's yaw)."""
+    image: extrinsic · [cos i cos az, cos i sin az, sin i] · range (``utils/range_image_utils.py:286-291``, the
+    azimuth from +π at column 0 to −π less the extrinsic's yaw, and :345-358, polar → vehicle)."""
     h, w = ranges.shape
     extrinsic = _matrix(calibration["extrinsic.transform"])
     azimuth = ((w - np.arange(w) - 0.5) / w * 2 - 1) * math.pi - math.atan2(extrinsic[1, 0], extrinsic[0, 0])

@@ -413,8 +413,9 @@ def test_curate_sources_states_the_corrected_conventions():
 
 
 def test_pixel_poses_that_differ_by_row_move_each_return_by_its_own_pixels_pose():
-    """A lidar whose beams do not fire together: every pixel its own pose (range_image_utils.py:360-369, per pixel),
-    turning about all three axes and moving along all three, then the frame's world_from_vehicle⁻¹."""
+    """A lidar whose beams do not fire together: every pixel its own pose (``utils/range_image_utils.py:360-381``,
+    R = Rz·Ry·Rx by ``utils/transform_utils.py:77-125``; see `waymo_spec`), turning about all three axes and moving
+    along all three, then the frame's world_from_vehicle⁻¹."""
     rng = np.random.default_rng(5)
     h, w = 12, 40
     ranges = rng.uniform(3.0, 50.0, (h, w))
@@ -438,8 +439,9 @@ def test_pixel_poses_that_differ_by_row_move_each_return_by_its_own_pixels_pose(
 
 
 def test_by_camera_groups_both_projections_of_every_part_in_order():
-    """Each seen return carries [camera, x, y, camera, x, y] (lidar_camera_projection: up to two cameras); a camera's
-    group holds, part after part, the points whose first projection is it, then those whose second is it."""
+    """Each seen return carries [camera, x, y, camera, x, y] (``v2/perception/lidar.py:65-95``, see `waymo_spec`:
+    up to two cameras per return); a camera's group holds, part after part, the points whose first projection is
+    it, then those whose second is it."""
     rng = np.random.default_rng(6)
     parts = []
     for n in (50, 30):
