@@ -379,18 +379,38 @@ def _partition(work: np.ndarray, pivots: list[int], start: int, stop: int) -> No
     no larger and every value after it no smaller, touching only ``work[start:stop]``."""
     if not pivots:
         return
+    _partition_ranks(_ordered_as_integers(work), pivots, start, stop)
+
+
+def _ordered_as_integers(work: np.ndarray) -> np.ndarray:
+    """``work`` itself, or, when it is float32 or float64 with no sign bit set anywhere (no negative number, no
+    −0, no negative NaN), its bits as int32 / int64: for such floats the integers' order is the numbers' (+inf
+    above them, the NaNs above +inf, as numpy sorts them), and numpy partitions integers with its vectorised
+    (x86-simd-sort) selection, which it does not use for floats: 0.35× the time on a 77k-value depth probe."""
+    integer = {np.dtype(np.float32): np.int32, np.dtype(np.float64): np.int64}.get(work.dtype)
+    if integer is None or not work.size:
+        return work
+    bits = work.view(integer)
+    return bits if bits.min() >= 0 else work
+
+
+def _partition_ranks(work: np.ndarray, pivots: list[int], start: int, stop: int) -> None:
+    """`_partition` on an array whose dtype numpy orders as the values are to be ordered."""
+    if not pivots:
+        return
     middle = len(pivots) // 2
     rank = pivots[middle]
     work[start:stop].partition(rank - start)
-    _partition(work, pivots[:middle], start, rank)
-    _partition(work, pivots[middle + 1:], rank + 1, stop)
+    _partition_ranks(work, pivots[:middle], start, rank)
+    _partition_ranks(work, pivots[middle + 1:], rank + 1, stop)
 
 
 def percentile(values: np.ndarray, q: float) -> float:
     """``np.percentile(values, q)`` for one percentile given as a Python number, to the last bit, as `percentiles`
     computes it; numpy interpolates a scalar ``q`` in the values' own dtype (its ``weak_q``: float32 values give
     a float32 result), a list in float64."""
-    ordered = np.sort(np.asarray(values).ravel())
+    values = np.asarray(values).ravel()
+    ordered = np.sort(_ordered_as_integers(values)).view(values.dtype)
     if not ordered.size or np.isnan(ordered[-1]) or not 0 <= q <= 100:
         return float(np.percentile(ordered, q))  # numpy's own answer, or its error
     virtual = (ordered.size - 1) * np.true_divide(q, 100)

@@ -5,8 +5,8 @@ along that direction: ``B = |Σ s − Σ max(0, s − s_blur)| / Σ s`` (0 = sha
 of gradient sums, so flat, textureless regions add little to either sum and sharp plain renders are not punished
 (variance of the Laplacian is; see filters-and-focal.md §1). The four directions are the two image axes and the
 two axes of the central half rotated by 45°, so motion blur at any angle shows in one of them; ``spread`` (max −
-min) is large under motion blur. Same values as ``skimage.measure.blur_effect(h_size=11)`` on each axis, computed
-with OpenCV in float32 (about 10× faster).
+min) is large under motion blur. Same values as ``skimage.measure.blur_effect(h_size=11)`` on each axis, to
+float64's rounding, computed exactly in int16 with OpenCV (`crete_blur`).
 
 A second, depth-aware vote catches isotropic (defocus) blur, which the ratio sees less well: on pixels where
 the depth jumps by more than 5 % and the 7×7 intensity range exceeds 12 levels, the image gradient over the local
@@ -46,37 +46,52 @@ H_SIZE = 11
 def crete_blur(gray: np.ndarray, h_size: int = H_SIZE, gradients: tuple | None = None) -> list[float]:
     """Blur effect along rows (axis 0) and columns (axis 1) of a grey image; NaN where there is no gradient.
 
-    The sharp gradient is the uint8 image's 3×3 Sobel in int16 (``gradients`` = `cv2.spatialGradient`'s (∂x, ∂y)
-    if the caller has them): whole numbers, the float32 Sobel's own inside the border rows and columns that the
-    sums leave out, for less than half its cost. The re-blurred image's is a float32 Sobel, as skimage takes it."""
+    Exact: skimage's ``blur_effect`` (skimage/measure/_blur_effect.py) to float64's rounding, in int16 arithmetic,
+    except that no gradient at all gives NaN here (skimage's ε floor makes it 1).
+    The sharp gradient is the uint8 image's 3×3 Sobel (``gradients`` = `cv2.spatialGradient`'s (∂x, ∂y) if the
+    caller has them). The re-blurred image is the window sum of ``h_size`` (odd) pixels over ``h_size``, so its
+    Sobel along the axis is ``Sobel(sums) / h_size``, and ``sums[i + 1] − sums[i − 1]`` telescopes to the four
+    pixels ``g[i + r + 1] + g[i + r] − g[i − r] − g[i − r − 1]`` (r = h_size // 2, the image reflected beyond its
+    edge as ``scipy.ndimage`` and ``cv2.BORDER_REFLECT`` do), smoothed 1-2-1 across the axis. Then
+    ``Σ max(0, |sharp| − |Sobel(sums)| / h_size)`` is an integer over ``h_size``, and each direction's ratio a
+    quotient of whole numbers, rounded once. (The float32 re-blur it replaces was within 4·10⁻⁷ of it.)"""
     import cv2
 
-    image = gray.astype(np.float32)
+    if h_size % 2 != 1 or not 1 <= h_size <= 31:  # 31·1020 is int16's last safe multiple of a Sobel
+        raise ValueError(f"h_size must be odd, 1 … 31, got {h_size}")
     gx, gy = cv2.spatialGradient(gray) if gradients is None else gradients
-    values = []
-    for axis in (0, 1):
-        dx, dy = (0, 1) if axis == 0 else (1, 0)
-        blurred = box_blur(image, np.ones((h_size, 1) if axis == 0 else (1, h_size), np.float32))
-        sharp = np.abs(gy if axis == 0 else gx).astype(np.float32)  # |Sobel| ≤ 1020: no int16 overflow
-        reblurred = np.abs(cv2.Sobel(blurred, cv2.CV_32F, dx, dy, ksize=3, borderType=cv2.BORDER_REFLECT))
-        lost = cv2.max(cv2.subtract(sharp, reblurred), 0.0)
-        m1 = cv2.sumElems(sharp[2:-1, 2:-1])[0]  # skimage leaves out the same border rows and columns
-        m2 = cv2.sumElems(lost[2:-1, 2:-1])[0]
-        values.append(abs(m1 - m2) / m1 if m1 > 0 else math.nan)
-    return values
+    return [_reblur_ratio(gray, gy, 0, h_size), _reblur_ratio(gray, gx, 1, h_size)]
 
 
-def box_blur(image: np.ndarray, ones: np.ndarray) -> np.ndarray:
-    """``cv2.blur(image, (w, h), borderType=cv2.BORDER_REFLECT)`` of a float32 image of whole numbers in
-    [0, 255], to the bit, in 0.6× its time; ``ones`` is the h × w kernel of ones, one side 1, the other below
-    2¹². The window sums are whole numbers below 2²⁴, so OpenCV's vectorised float32 correlation gets them
-    exactly, as the box filter's float64 sums do; the box filter then scales by 1/n in float64 and rounds to
-    float32, which for a whole number over n is the correctly rounded quotient that float32 division gives (a
-    whole number over n is never within a float64 rounding of a float32 tie)."""
+def _reblur_ratio(gray: np.ndarray, sharp: np.ndarray, axis: int, h_size: int) -> float:
+    """One direction of `crete_blur`; ``sharp`` is the Sobel along ``axis``. Like skimage, it sums over the
+    interior: rows and columns 2 … n − 2."""
     import cv2
 
-    sums = cv2.filter2D(image, cv2.CV_32F, ones, borderType=cv2.BORDER_REFLECT)
-    return np.divide(sums, np.float32(ones.size), out=sums)
+    h, w = gray.shape
+    if min(h, w) < 4:
+        return math.nan
+    r, n, m, across = h_size // 2, gray.shape[axis], gray.shape[1 - axis], 1 - axis
+    pad = (r + 1, r + 1, 0, 0) if axis == 0 else (0, 0, r + 1, r + 1)
+    padded = cv2.copyMakeBorder(gray, *pad, cv2.BORDER_REFLECT)  # padded[k] = gray[k − r − 1] along the axis
+    pairs = cv2.add(_span(padded, axis, 1, None), _span(padded, axis, 0, -1), dtype=cv2.CV_16S)
+    # pairs[k] = gray[k − r − 1] + gray[k − r], so sums[i + 1] − sums[i − 1] = pairs[i + 2r + 1] − pairs[i]
+    step = cv2.subtract(_span(pairs, axis, 2 * r + 3, 2 * r + n), _span(pairs, axis, 2, n - 1))  # i = 2 … n − 2
+    halves = cv2.add(_span(step, across, 1, m - 1), _span(step, across, 2, m))  # step[j] + step[j + 1]
+    reblurred = cv2.add(_span(halves, across, 0, -1), _span(halves, across, 1, None))  # 1-2-1, j = 2 … m − 2
+    inner = sharp[2:-1, 2:-1]
+    m1 = cv2.norm(inner, cv2.NORM_L1)  # Σ |sharp|, a whole number
+    if m1 == 0:
+        return math.nan
+    scaled = np.multiply(np.abs(inner), np.int16(h_size))  # ≤ 1020·h_size
+    # Σ max(0, x) = (Σ x + Σ |x|) / 2, x = h_size·|sharp| − |Sobel(sums)|: whole numbers, exact in float64
+    lost = (h_size * m1 - cv2.norm(reblurred, cv2.NORM_L1) + cv2.norm(scaled, np.abs(reblurred), cv2.NORM_L1)) / 2
+    return abs(h_size * m1 - lost) / (h_size * m1)
+
+
+def _span(array: np.ndarray, axis: int, start: int, stop: int | None) -> np.ndarray:
+    """``array[start:stop]`` along ``axis`` (0 or 1) of a 2-D array, as a view."""
+    return array[start:stop] if axis == 0 else array[:, start:stop]
 
 
 def rotated_centre(gray: np.ndarray, degrees: float = 45.0) -> np.ndarray:

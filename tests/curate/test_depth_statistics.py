@@ -69,3 +69,37 @@ def test_finite_percentiles_of_nothing_finite_is_none():
 
     assert finite_percentiles(np.array([np.nan, np.inf, -np.inf], np.float32), [50]) is None
     assert finite_percentiles(np.zeros(0, np.float32), [50]) is None
+
+
+nonnegative32 = st.floats(0, 1e6, width=32) | st.sampled_from([0.0, np.inf, np.nan])
+
+
+@given(arrays(np.float32, st.integers(1, 3000), elements=nonnegative32), st.data())
+def test_selection_on_the_bits_of_nonnegative_floats_is_numpys(values, data):
+    """Depth is never negative, so selection partitions its bits as integers (numpy's vectorised path): the
+    ranks, percentiles and finite percentiles still equal numpy's on the floats, NaN last, +inf before it."""
+    from curate.geometry import finite_percentiles, order_statistics
+
+    ranks = sorted(set(data.draw(st.lists(st.integers(0, values.size - 1), min_size=1, max_size=6))))
+    ordered = np.sort(values)
+    found = order_statistics(values, ranks)
+    assert all(found[r] == ordered[r] or (np.isnan(found[r]) and np.isnan(ordered[r])) for r in ranks)
+    q = data.draw(st.lists(st.floats(0, 100, allow_nan=False), min_size=1, max_size=4))
+    finite = values[np.isfinite(values)]
+    assert finite_percentiles(values, q) == (np.percentile(finite, q).tolist() if finite.size else None)
+    if finite.size:
+        assert percentile(finite, q[0]) == float(np.percentile(finite, q[0]))
+
+
+def test_a_sign_bit_anywhere_keeps_the_float_order():
+    """−0, a negative NaN or a negative number would sort wrongly as integers (first, not equal or last)."""
+    from curate.geometry import order_statistics
+
+    negative_nan = np.array([0xFFC00000], np.uint32).view(np.float32)[0]
+    for odd in (np.float32(-0.0), negative_nan, np.float32(-2.5)):
+        values = np.array([3.0, odd, 1.0, np.inf, 0.0, 2.0, np.nan], np.float32)
+        ordered = np.sort(values)
+        found = order_statistics(values, list(range(values.size)))
+        for rank in range(values.size):
+            assert found[rank] == ordered[rank] or (np.isnan(found[rank]) and np.isnan(ordered[rank])), (odd, rank)
+        assert percentile(values[np.isfinite(values)], 50) == float(np.percentile(values[np.isfinite(values)], 50))

@@ -1,6 +1,7 @@
 import dataclasses
 import math
 
+import cv2
 import numpy as np
 import pytest
 from skimage.measure import blur_effect
@@ -23,12 +24,33 @@ def th(name):
     return filters.family_thresholds(VALUES, name)
 
 
-def test_opencv_blur_effect_equals_scikit_image():
-    gray = np.random.default_rng(0).integers(0, 255, (90, 120)).astype(np.uint8)
-    gray = np.ascontiguousarray(np.repeat(gray, 2, axis=1)[:, :120])
-    ours = blur.crete_blur(gray)
-    theirs = blur_effect(gray, h_size=11, reduce_func=None)
-    np.testing.assert_allclose(ours, theirs, rtol=1e-5)
+def test_the_blur_effect_is_scikit_images_to_float64s_rounding():
+    """Crete's re-blur ratio as scikit-image computes it in float64 (skimage 0.26, skimage/measure/_blur_effect.py
+    lines 83–96: ``ndi.uniform_filter1d``, ``sobel`` along each axis, sums over ``slice(2, s − 1)``), on noise,
+    smooth, binary and plain images of every small size, for odd window lengths. The float32 computation it
+    replaced was 4·10⁻⁷ off; where there is no gradient at all skimage's ε floor (line 90) gives 1, ours NaN."""
+    rng = np.random.default_rng(1)
+    worst = 0.0
+    for trial in range(160):
+        h, w = (int(v) for v in rng.integers(4, 70, 2))
+        gray = rng.integers(0, 256, (h, w)).astype(np.uint8)
+        if trial % 4 == 1:
+            gray = cv2.GaussianBlur(gray, (5, 5), 2)
+        if trial % 4 == 2:
+            gray = np.where(rng.random((h, w)) < 0.5, 0, 255).astype(np.uint8)
+        if trial % 4 == 3:
+            gray = np.ascontiguousarray(np.repeat(gray, 2, axis=1)[:, :w])  # steps of two pixels
+        for h_size in (1, 3, 11, 31):
+            ours = blur.crete_blur(gray, h_size)
+            theirs = blur_effect(gray, h_size=h_size, reduce_func=None)
+            for mine, reference in zip(ours, theirs, strict=True):
+                worst = max(worst, abs(mine - reference) / reference)
+    assert worst < 1e-12
+    rotated = blur.rotated_centre(np.random.default_rng(2).integers(0, 256, (240, 320)).astype(np.uint8))
+    np.testing.assert_allclose(blur.crete_blur(rotated), blur_effect(rotated, h_size=11, reduce_func=None), rtol=1e-12)
+    assert all(math.isnan(v) for v in blur.crete_blur(np.full((40, 60), 7, np.uint8)))
+    with pytest.raises(ValueError, match="h_size"):
+        blur.crete_blur(rotated, 12)
 
 
 def test_all_nan_depth_is_dropped_for_coverage_with_a_clear_reason():

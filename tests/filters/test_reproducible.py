@@ -82,25 +82,6 @@ def test_the_grey_image_of_a_freed_sample_is_never_served_for_a_new_one():
     assert stale == 0
 
 
-def test_the_box_blur_is_opencvs_to_the_bit():
-    """`blur.box_blur` (a float32 correlation and a division) against ``cv2.blur`` itself, on whole-number
-    images as the blur filter gives it, every kernel length it could meet and odd and even ones, both axes."""
-    rng = np.random.default_rng(0)
-    for trial in range(60):
-        h, w = (int(v) for v in rng.integers(1, 90, 2))
-        image = rng.integers(0, 256, (h, w)).astype(np.uint8)
-        if trial % 3 == 1:
-            image = cv2.GaussianBlur(image, (5, 5), 2)
-        if trial % 3 == 2:
-            image[:] = 255
-        image = image.astype(np.float32)
-        for n in (1, 2, 3, 5, 11, 12, 31):
-            for ksize in ((1, n), (n, 1)):  # (width, height)
-                ones = np.ones(ksize[::-1], np.float32)
-                expected = cv2.blur(image, ksize, borderType=cv2.BORDER_REFLECT)
-                assert blur.box_blur(image, ones).tobytes() == expected.tobytes(), (h, w, ksize)
-
-
 def test_the_nearest_shrink_is_opencvs():
     rng = np.random.default_rng(1)
     for (height, width), (h, w) in [((480, 640), (240, 320)), ((1280, 1920), (213, 320)), ((960, 1280), (240, 320)),
