@@ -19,7 +19,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import filters  # noqa: E402
-from bench.curate_throughput import baseline  # noqa: E402
+from bench.curate_throughput import task_floor  # noqa: E402
 from curate.config import resolve  # noqa: E402
 from tests.filters import checkset  # noqa: E402
 
@@ -49,7 +49,7 @@ def main() -> None:
     base, cost = [], []
     with tempfile.TemporaryDirectory() as directory:
         for _ in range(args.rounds):
-            base.append(baseline(samples, directory))
+            base.append(task_floor(samples, directory)[0])  # wall seconds
             cost.append(filter_seconds(samples, values))
     b, c = min(base) / len(samples), min(cost) / len(samples)
     print(f"\nper 640x480 sample: codec baseline {b * 1e3:.2f} ms, all filters {c * 1e3:.2f} ms, "

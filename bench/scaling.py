@@ -7,9 +7,12 @@
    medians of per-round ratios, so a VM whose speed drifts during the bench moves numerator and denominator alike.
 2. **Ray's overhead per task** at each worker count: workers × (Δt_ray − Δt_local) / Δtasks, the wall time each
    task costs Ray beyond the local pool (scheduling, shipping the task and its marker, a worker's first
-   imports amortised), and its share of a task of the default ``run.units_per_task``. Target: < 5 %. The same
-   overhead is also taken with tasks that only sleep (``--dispatch``: the real config and task shipped, a
-   marker back), which a busy machine's CPU contention barely disturbs.
+   imports amortised), and its share of a task of the default ``run.units_per_task``. Target: < 5 %, judged
+   where the workers fit the machine's cores (a cluster gives each worker a core); with more workers than
+   cores (4 on a 2-core VM) the figure is Ray's daemons and the oversubscribed workers fighting for the cores,
+   printed but not judged. The same overhead is also taken with tasks that only sleep (``--dispatch``: the
+   real config and task shipped, a marker back), which a busy machine's CPU contention barely disturbs; it is
+   judged at every worker count.
 3. **Peak memory of a worker** (this process runs the tasks: ``--workers 1``) on 2048×1550 frames (the size of
    Argoverse 2's ring cameras) read by the folder source, with 2 and with 20 samples per task: the peak RSS
    above the worker's own baseline (the interpreter with every library a task uses loaded and initialised by a
@@ -106,15 +109,18 @@ def workers_and_ray(directory: str, scenes: int, with_ray: bool, rounds: int = R
         return passed, units * per_task
     print(f"a unit (scene) takes {per_task:.2f} s on one worker; the default task is run.units_per_task = {units} "
           f"units = {units * per_task:.2f} s")
+    cores = len(os.sched_getaffinity(0))
     for w in counts:
         # each task's extra wall time on its worker, against the local pool of the same round
         overhead = per_round(lambda r, w=w: w * (runs[f"ray{w}"][r][0] - runs[f"local{w}"][r][0]))
         share = max(overhead, 0.0) / (units * per_task + max(overhead, 0.0))
         ok = share < 0.05
-        passed &= ok
+        judged = w <= cores
+        passed &= ok or not judged
+        judgement = f"target < 5 %  {verdict(ok)}" if judged else f"{w} workers on {cores} cores: not judged"
         print(f"ray, {w} worker(s): {FRAMES / median(f'ray{w}'):7.1f} samples/s   "
               f"{median(f'local{w}') / median(f'ray{w}'):.2f} of local   overhead {overhead * 1000:6.1f} ms/task = "
-              f"{100 * share:4.1f} % of a default task   target < 5 %  {verdict(ok)}   "
+              f"{100 * share:4.1f} % of a default task   {judgement}   "
               f"(fixed start {median(f'ray{w}', 1):4.1f} s vs {median(f'local{w}', 1):4.1f} s local)")
     return passed, units * per_task
 
@@ -149,14 +155,21 @@ def dispatch_overhead(workers: int, count: int = 12) -> float:
     return workers * (seconds - count * SLEEP) / len(tasks)
 
 
-def dispatch(default_task_seconds: float | None) -> None:
+def dispatch(default_task_seconds: float | None) -> bool:
+    """Print Ray's dispatch overhead at 1, 2 and 4 workers; True when each is < 5 % of a default task (or when
+    there is no default task to compare with)."""
     print(f"Ray dispatch, warm workers, tasks that sleep {SLEEP} s (the real config and task shipped, a marker "
           "back):")
+    passed = True
     for w in (1, 2, 4):
         per_task = dispatch_overhead(w)
-        share = "" if default_task_seconds is None else \
-            f" = {100 * max(per_task, 0) / (default_task_seconds + max(per_task, 0)):4.1f} % of a default task"
+        share = ""
+        if default_task_seconds is not None:
+            fraction = max(per_task, 0) / (default_task_seconds + max(per_task, 0))
+            passed &= fraction < 0.05
+            share = f" = {100 * fraction:4.1f} % of a default task   target < 5 %  {verdict(fraction < 0.05)}"
         print(f"  {w} worker(s): {per_task * 1000:6.1f} ms per task{share}")
+    return passed
 
 
 MEMORY_PROBE = """
@@ -233,7 +246,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as directory:
         passed, default_task = workers_and_ray(directory, args.scenes, not args.skip_ray, args.rounds)
         if not args.skip_ray:
-            dispatch(default_task)
+            passed &= dispatch(default_task)
         if not args.skip_memory:
             passed &= memory(directory)
     print("PASS" if passed else "FAIL")
