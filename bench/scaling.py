@@ -55,6 +55,19 @@ def curate_run(out: str, workers: int, scenes: int, *extra: str) -> float:
 
 
 ROUNDS = 3
+_SPIN = ("import time\nt = time.perf_counter()\nx = 0\nfor i in range(20_000_000):\n    x += i\n"
+         "print(time.perf_counter() - t)")
+
+
+def core_capacity() -> float:
+    """How many cores' worth two CPU-bound processes get here now: 2 × (one loop's seconds alone) ÷ (the slower
+    of two run together); 2.0 on two free cores. A VM whose second vCPU is busy elsewhere gives less, and no
+    pool can beat it."""
+    def spins(n: int) -> float:
+        procs = [subprocess.Popen([sys.executable, "-c", _SPIN], stdout=subprocess.PIPE, text=True) for _ in range(n)]
+        return max(float(p.communicate()[0]) for p in procs)
+
+    return 2 * spins(1) / spins(2)
 
 
 def marginals(directory: str, configs: dict[str, tuple[int, tuple[str, ...]]], scenes: int, rounds: int = ROUNDS
@@ -64,7 +77,9 @@ def marginals(directory: str, configs: dict[str, tuple[int, tuple[str, ...]]], s
     slows down or speeds up during the bench (a VM's neighbours) shifts all configs of that round alike: figures
     are medians over the rounds, and ratios the medians of each round's own ratio."""
     pairs: dict[str, list[tuple[float, float]]] = {name: [] for name in configs}
+    pairs["capacity"] = []
     for r in range(rounds):
+        pairs["capacity"].append((core_capacity(), 0.0))
         for name, (workers, extra) in configs.items():
             small = curate_run(f"{directory}/{name}-{r}-1", workers, scenes, *extra)
             large = curate_run(f"{directory}/{name}-{r}-2", workers, 2 * scenes, *extra)
@@ -102,7 +117,10 @@ def workers_and_ray(directory: str, scenes: int, with_ray: bool, rounds: int = R
               f"(fixed start {median(f'local{w}', 1):4.1f} s)")
     speedup = per_round(lambda r: runs["local1"][r][0] / runs["local2"][r][0])
     passed = speedup >= 1.9
-    print(f"2 local workers vs 1: {speedup:.2f}×   target ≥ 1.90  {verdict(passed)}")
+    capacity = median("capacity")
+    print(f"2 local workers vs 1: {speedup:.2f}×   target ≥ 1.90  {verdict(passed)}   (two CPU-bound processes got "
+          f"{capacity:.2f}× one here, same rounds: {speedup / capacity:.2f} of what the cores gave"
+          f"{'; the machine did not have 2 free cores' if capacity < 1.9 else ''})")
     per_task = one  # one worker's seconds for one unit (a scene)
     units = BASE_DEFAULTS["run.units_per_task"]
     if not with_ray:
