@@ -5,6 +5,8 @@
    cancels the fixed start cost (spawning workers, starting Ray), which is printed apart. Target: 2 local workers
    ≥ 1.9× one (on a machine with 2 free cores). Each round runs every configuration in turn and ratios are
    medians of per-round ratios, so a VM whose speed drifts during the bench moves numerator and denominator alike.
+   Each round also measures what two CPU-bound processes get together against one alone (`core_capacity`, 2.0
+   on two free cores), printed beside the speedup: a VM's second vCPU is not always a free core.
 2. **Ray's overhead per task** at each worker count: workers × (Δt_ray − Δt_local) / Δtasks, the wall time each
    task costs Ray beyond the local pool (scheduling, shipping the task and its marker, a worker's first
    imports amortised), and its share of a task of the default ``run.units_per_task``: reported. On a small
