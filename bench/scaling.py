@@ -73,21 +73,22 @@ def core_capacity() -> float:
 
 
 def marginals(directory: str, configs: dict[str, tuple[int, tuple[str, ...]]], scenes: int, rounds: int = ROUNDS
-              ) -> dict[str, list[tuple[float, float]]]:
+              ) -> tuple[dict[str, list[tuple[float, float]]], list[float]]:
     """Per config (name → workers, extra flags), per round: (seconds per extra scene, fixed start seconds), from a
-    run of ``scenes`` and one of ``2 × scenes`` scenes. Every round runs every config in turn, so a machine that
-    slows down or speeds up during the bench (a VM's neighbours) shifts all configs of that round alike: figures
-    are medians over the rounds, and ratios the medians of each round's own ratio."""
+    run of ``scenes`` and one of ``2 × scenes`` scenes; and each round's `core_capacity`, taken before its runs.
+    Every round runs every config in turn, so a machine that slows down or speeds up during the bench (a VM's
+    neighbours) shifts all configs of that round alike: figures are medians over the rounds, and ratios the
+    medians of each round's own ratio."""
     pairs: dict[str, list[tuple[float, float]]] = {name: [] for name in configs}
-    pairs["capacity"] = []
+    capacities: list[float] = []
     for r in range(rounds):
-        pairs["capacity"].append((core_capacity(), 0.0))
+        capacities.append(core_capacity())
         for name, (workers, extra) in configs.items():
             small = curate_run(f"{directory}/{name}-{r}-1", workers, scenes, *extra)
             large = curate_run(f"{directory}/{name}-{r}-2", workers, 2 * scenes, *extra)
             per_scene = (large - small) / scenes
             pairs[name].append((per_scene, small - scenes * per_scene))
-    return pairs
+    return pairs, capacities
 
 
 def verdict(ok: bool) -> str:
@@ -102,7 +103,7 @@ def workers_and_ray(directory: str, scenes: int, with_ray: bool, rounds: int = R
     configs = {f"local{w}": (w, ()) for w in counts}
     if with_ray:
         configs.update({f"ray{w}": (w, ("--executor", "ray")) for w in counts})
-    runs = marginals(directory, configs, scenes, rounds)
+    runs, capacities = marginals(directory, configs, scenes, rounds)
 
     def median(name: str, field: int = 0) -> float:
         return statistics.median(pair[field] for pair in runs[name])
@@ -119,7 +120,7 @@ def workers_and_ray(directory: str, scenes: int, with_ray: bool, rounds: int = R
               f"(fixed start {median(f'local{w}', 1):4.1f} s)")
     speedup = per_round(lambda r: runs["local1"][r][0] / runs["local2"][r][0])
     passed = speedup >= 1.9
-    capacity = median("capacity")
+    capacity = statistics.median(capacities)
     print(f"2 local workers vs 1: {speedup:.2f}×   target ≥ 1.90  {verdict(passed)}   (two CPU-bound processes got "
           f"{capacity:.2f}× one here, same rounds: {speedup / capacity:.2f} of what the cores gave"
           f"{'; the machine did not have 2 free cores' if capacity < 1.9 else ''})")

@@ -68,8 +68,7 @@ def _reblur_ratio(gray: np.ndarray, sharp: np.ndarray, axis: int, h_size: int) -
     interior: rows and columns 2 … n − 2."""
     import cv2
 
-    h, w = gray.shape
-    if min(h, w) < 4:
+    if min(gray.shape) < 4:
         return math.nan
     r, n, m, across = h_size // 2, gray.shape[axis], gray.shape[1 - axis], 1 - axis
     pad = (r + 1, r + 1, 0, 0) if axis == 0 else (0, 0, r + 1, r + 1)

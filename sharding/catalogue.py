@@ -88,6 +88,11 @@ def run_root(run: str) -> str:
     return run[: -len("/index.json")] if run.endswith("/index.json") or run == "index.json" else run
 
 
+def is_s3(url: str) -> bool:
+    """Whether a URL names S3 (s3fs serves ``s3://`` and ``s3a://``)."""
+    return url.startswith(("s3://", "s3a://"))
+
+
 def filesystem(url: str, storage_options: dict | None = None, private: bool = False):
     """(fsspec filesystem, path on it) of a URL: call it in the process that will use the filesystem.
     ``private``: a new instance, not fsspec's shared one, so it is closed when dropped. On ``s3://`` the
@@ -95,7 +100,7 @@ def filesystem(url: str, storage_options: dict | None = None, private: bool = Fa
     import fsspec
 
     options = {**(storage_options or {}), **({"skip_instance_cache": True} if private else {})}
-    if url.startswith(("s3://", "s3a://")) and not {"session", "profile"} & options.keys():
+    if is_s3(url) and not {"session", "profile"} & options.keys():
         session = s3_session()
         if session is not None:
             options["session"] = session

@@ -39,7 +39,7 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 
-from sharding.catalogue import Catalogue, filesystem
+from sharding.catalogue import Catalogue, filesystem, is_s3
 
 PART = ".part"
 SHARD_SUFFIX = ".tar"
@@ -254,8 +254,7 @@ class ShardReader:
             from fsspec.implementations.local import LocalFileSystem
 
             url = self.catalogue.run_roots[run]
-            s3 = url.startswith(("s3://", "s3a://"))
-            fs, root = filesystem(url, shard_options(self.storage_options) if self.checked and s3 else
+            fs, root = filesystem(url, shard_options(self.storage_options) if self.checked and is_s3(url) else
                                   self.storage_options)
             self._runs[run] = (fs, root, isinstance(fs, LocalFileSystem))
         return self._runs[run]
