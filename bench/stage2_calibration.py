@@ -16,7 +16,9 @@ Runs: Stage 1 (300 steps), then from its checkpoint five Stage-2 runs of 600 ste
 each): ``full`` (the paper's: pixel scale field, ray correction δ_max = 0.1, on ``train``), ``no_ray`` (δ_max = 0),
 ``global`` (one scale per image, MoGe-2's head), ``no_shift`` (the relative map calibrated without recovering its
 z-shift first, as the trainer did before) and ``narrow`` (``full`` on ``narrow``). Every figure is
-``python -m train.eval`` (MoGe's metrics, EMA weights) on held-out data.
+``python -m train.eval`` (MoGe's metrics, EMA weights) on held-out data. Printed beside them: the floors that
+a Stage 2 on this Stage-1 map cannot pass (the best FOV-blind camera, the best single scale), and whether the
+Stage-1 map depends on its image at all (relative AbsRel on each sample's own image and on another's).
 
 Targets: ``full`` lowers metric AbsRel by ≥ 25 % from its step 0, and ray MaeDeg by ≥ 25 % from its step 0 and
 from the Stage-1 points' directions; ray correction on < off (ray MaeDeg); scale field < global scale (metric
@@ -48,6 +50,7 @@ STAGE1_STEPS, STAGE2_STEPS = 300, 600
 NARROW_BAND = (55.0, 65.0)
 VARIANTS = {"full": [], "no_ray": ["model.delta_max=0.0"], "global": ["model.scale=global"],
             "no_shift": ["model.recover_shift=false"], "narrow": []}
+ANCHORS = 64  # anchors tried by the evaluation's relative alignment (`python -m train.eval --anchors`)
 ONE_THREAD = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONPATH": REPO}
 
 
@@ -91,7 +94,7 @@ def _last_line(path: str) -> str:
 
 def evaluate(checkpoint: str, runs: list[str]) -> dict:
     return json.loads(sh("-m", "train.eval", "--checkpoint", checkpoint, "--runs", ",".join(runs),
-                         "--anchors", "64", threads_env=ONE_THREAD))
+                         "--anchors", str(ANCHORS), threads_env=ONE_THREAD))
 
 
 def fov_blind_floor(runs: list[str]) -> tuple[float, float]:
@@ -158,6 +161,36 @@ def scale_floors(checkpoint: str, runs: list[str]) -> tuple[float, float]:
     return abs_rel([one] * len(pairs)), abs_rel(own)
 
 
+def image_dependence(checkpoint: str, runs: list[str]) -> tuple[float, float]:
+    """Held-out relative AbsRel of a Stage-1 checkpoint against each sample's GT, predicted (a) from the sample's
+    own image and (b) from the image of the sample half the set away (another scene, often another kind). Equal
+    figures mean the map ignores the image: then no Stage 2 can tell one scene's size or field of view from
+    another's, and its floors are the single-scale and FOV-blind rows."""
+    import torch
+
+    from sharding.stream import Stream
+    from sharding.torch_stream import collate
+    from train.data import to_device
+    from train.eval import align_relative_depth, depth_metrics, load_model
+
+    model, cfg, _ = load_model(checkpoint, "cpu")
+    stream = Stream(runs)
+    batches = [to_device(collate([s], 0), torch.device("cpu"))
+               for s in map(stream.read_row, range(len(stream.catalogue))) if s]
+
+    def abs_rel(image_of) -> float:
+        scores = []
+        with torch.no_grad():
+            for i, batch in enumerate(batches):
+                z = model(batches[image_of(i)]["rgb"], cfg["model"]["eval_tokens"], metric=False)["points"][0, ..., 2]
+                valid, gt = batch["valid"][0], batch["depth"][0].float()
+                scores.append(depth_metrics(align_relative_depth(z, gt, valid, anchors=ANCHORS), gt, valid)[0])
+        return sum(scores) / len(scores)
+
+    n = len(batches)
+    return abs_rel(lambda i: i), abs_rel(lambda i: (i + n // 2) % n)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="", help="keep runs and checkpoints here (default: a temporary folder)")
@@ -191,9 +224,10 @@ def main() -> None:
             jobs[name] = (os.path.join(root, f"stage2-{name}", "last.pt"), held)
         jobs["full@outside"] = (os.path.join(root, "stage2-full", "last.pt"), data["outside"])
         scores = dict(zip(jobs, pool.map(lambda job: evaluate(*job), jobs.values()), strict=True))
-    total_s = time.perf_counter() - began
     scores["fov_blind_floor"] = fov_blind_floor([data["heldout"]])
     scores["scale_floors"] = scale_floors(init, [data["heldout"]])
+    scores["image_dependence"] = image_dependence(init, [data["heldout"]])
+    total_s = time.perf_counter() - began
     report(scores, {"data": data_s, "stage1": s1_s, **{f"stage2 {k}": v for k, v in s2_s.items()},
                     "total": total_s})
 
@@ -213,6 +247,9 @@ def report(scores: dict, seconds: dict) -> None:
           f"{100 * s1['ray_recovered']['pct_3deg']:9.1f}%")
     floor, fov = scores["fov_blind_floor"]
     print(f"  any FOV-blind camera (best: hFOV {fov:.1f}°)     {'':>13} {'':>11} {floor:10.2f}°")
+    own_image, other_image = scores["image_dependence"]
+    print(f"  Stage 1, relative AbsRel on its own image   {own_image:13.3f}   on another sample's image: "
+          f"{other_image:.3f} (equal: the map ignores the image)")
     blind, own = scores["scale_floors"]
     print(f"  Stage-1 map × the best single scale         {blind:13.3f}   (blind to each scene's size)")
     print(f"  Stage-1 map × each image's best scale       {own:13.3f}   (a perfect scale head)")

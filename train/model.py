@@ -18,7 +18,7 @@
   = False`` uses P̂ itself). The relative map's shift is free under every relative loss, so its directions are
   off by an arbitrary amount; recovering it first, as MoGe's inference does, gives the ray correction and the
   scale field a camera-frame map to calibrate. Its scale is free too: the metric losses reach P̂'s shape and
-  directions but not that scale (`fixed_gauge`), which ŝ carries alone.
+  directions but not that scale (`fixed_gauge`, on P̂ before t is added), which ŝ carries alone.
 """
 
 from __future__ import annotations
@@ -67,7 +67,12 @@ def fixed_gauge(points: torch.Tensor) -> torch.Tensor:
     """The relative map as it is, but with no gradient along its free global scale: P̂ / c · sg(c), c the mean
     depth of each map. The forward value is P̂ itself; a loss on ŝ·P̂ can still move P̂'s shape and directions,
     but not trade P̂'s scale against ŝ's — a direction no relative loss sees, along which P̂ and ŝ would otherwise
-    drift together (measured: P̂ shrinking 6× while ŝ grew in 600 CPU steps, ŝ chasing a moving target)."""
+    drift together (measured: P̂ shrinking 6× while ŝ grew in 600 CPU steps, ŝ chasing a moving target).
+
+    It gauges P̂ itself, before the recovered z-shift t is added: t is not differentiated but scales with P̂
+    (P̂ → kP̂ gives t → kt), so P̂ + t only scales and no loss should see k. A gauge on P̂ + t leaves the
+    gradient P̂ − (P̂ + t)·c_P̂ / c_{P̂+t} along k, non-zero wherever t ≠ 0: with it the global-scale ablation's
+    relative map grew e^21-fold in 600 CPU steps, until ŝ sat at its clamp."""
     c = points[..., 2].mean((-2, -1)).abs().clamp_min(1e-12)[..., None, None, None]
     return points / c * c.detach()
 
@@ -190,7 +195,7 @@ class GeometryModel(nn.Module):
         shift = torch.zeros(b, device=x.device)
         if self.recover_shift:
             _, shift = recover_focal_shift(points, mask > 0.5)
-        camera = points + F.pad(shift[:, None, None, None], (2, 0)).expand_as(points)
-        corrected = apply_delta_to_ray(fixed_gauge(camera), raw["delta"], self.delta_max)
+        camera = fixed_gauge(points) + F.pad(shift[:, None, None, None], (2, 0)).expand_as(points)
+        corrected = apply_delta_to_ray(camera, raw["delta"], self.delta_max)
         return {"points": points, "mask": mask, "scale": scale, "delta": raw["delta"], "shift": shift,
                 "points_corrected": corrected, "metric_points": scale[..., None] * corrected}

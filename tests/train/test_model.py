@@ -157,6 +157,34 @@ def test_the_recovered_shift_puts_a_shifted_pinhole_map_back_in_the_camera_frame
         assert focal.item() == pytest.approx(50 / (math.hypot(w, h) / 2), rel=1e-5)  # f over the half diagonal
 
 
+def test_no_stage2_loss_reaches_the_relative_maps_scale_through_the_recovered_shift():
+    """The model's own composition, with a recovered z-shift t ≠ 0: P̂ → kP̂ moves t → kt (MoGe's recovery is
+    scale-equivariant), so the camera map P̂ + t only scales and no metric or ray loss may see k. t is not
+    differentiated, so a gauge taken on P̂ + t rather than on P̂ leaks a gradient along k: measured before the fix,
+    ∂/∂log k = −0.07 (metric) and −0.06 (ray) here, and the relative map's depth grew e^21-fold in 600 CPU steps
+    of the global-scale ablation until ŝ hit its clamp (metric AbsRel 1.000)."""
+    from train.losses import metric_losses
+
+    torch.manual_seed(0)
+    model = GeometryModel("tiny")
+    with torch.no_grad():
+        for last in model._stage2_outputs():
+            nn.init.normal_(last.weight, std=0.1)
+    log_k = torch.zeros((), requires_grad=True)  # adds log k to the head's log z: P̂ → k·P̂ (x = u′·z, y = v′·z)
+    model.heads["points"].register_forward_hook(
+        lambda module, inputs, raw: raw + torch.stack([0 * log_k, 0 * log_k, log_k])[None, :, None, None])
+    out = model(torch.randint(0, 256, (2, 3, 48, 64), dtype=torch.uint8), 12)
+    assert out["shift"].abs().min() > 0.1 * out["points"][..., 2].mean()  # a real shift in both samples
+    gt = out["points"].detach() * torch.tensor([3.0, 3.3, 3.0]) + torch.tensor([0.0, 0.0, 1.2])
+    batch = {"points": gt, "valid": torch.ones(gt.shape[:3], dtype=torch.bool), "metric": torch.ones(2, dtype=bool)}
+    losses = metric_losses(out, batch)
+    weights = list(model.heads["points"].parameters())
+    for name in ("metric", "ray"):
+        along_k, *shape = torch.autograd.grad(losses[name].sum(), [log_k, *weights], retain_graph=True)
+        assert abs(float(along_k)) < 1e-6, name
+        assert sum(float(g.abs().sum()) for g in shape) > 1e-3, name  # P̂'s shape and directions still learn
+
+
 def test_the_metric_losses_cannot_trade_the_relative_maps_scale_against_the_scale_field():
     """ŝ·P̂ is unchanged by P̂ → λP̂, ŝ → ŝ/λ, and no relative loss sees λ: left free, P̂ and ŝ drift along it. The
     metric path passes P̂ through `fixed_gauge`: the same values, no gradient along P̂'s global scale."""
