@@ -72,7 +72,7 @@ def fixed_gauge(points: torch.Tensor) -> torch.Tensor:
     It gauges P̂ itself, before the recovered z-shift t is added: t is not differentiated but scales with P̂
     (P̂ → kP̂ gives t → kt), so P̂ + t only scales and no loss should see k. A gauge on P̂ + t leaves the
     gradient P̂ − (P̂ + t)·c_P̂ / c_{P̂+t} along k, non-zero wherever t ≠ 0: with it the global-scale ablation's
-    relative map grew e^21-fold in 600 CPU steps, until ŝ sat at its clamp."""
+    relative map grew 90× (head rate 3e-3) to e^21-fold (3e-4) in 600 CPU steps, until ŝ sat at its clamp."""
     c = points[..., 2].mean((-2, -1)).abs().clamp_min(1e-12)[..., None, None, None]
     return points / c * c.detach()
 

@@ -161,8 +161,8 @@ def test_no_stage2_loss_reaches_the_relative_maps_scale_through_the_recovered_sh
     """The model's own composition, with a recovered z-shift t ≠ 0: P̂ → kP̂ moves t → kt (MoGe's recovery is
     scale-equivariant), so the camera map P̂ + t only scales and no metric or ray loss may see k. t is not
     differentiated, so a gauge taken on P̂ + t rather than on P̂ leaks a gradient along k: measured before the fix,
-    ∂/∂log k = −0.07 (metric) and −0.06 (ray) here, and the relative map's depth grew e^21-fold in 600 CPU steps
-    of the global-scale ablation until ŝ hit its clamp (metric AbsRel 1.000)."""
+    ∂/∂log k = −0.07 (metric) and −0.06 (ray) here, and the relative map's depth grew 90× to e^21-fold in 600 CPU
+    steps of the global-scale ablation until ŝ hit its clamp (metric AbsRel 1.000)."""
     from train.losses import metric_losses
 
     torch.manual_seed(0)
