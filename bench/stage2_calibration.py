@@ -161,11 +161,11 @@ def scale_floors(checkpoint: str, runs: list[str]) -> tuple[float, float]:
     return abs_rel([one] * len(pairs)), abs_rel(own)
 
 
-def image_dependence(checkpoint: str, runs: list[str]) -> tuple[float, float]:
-    """Held-out relative AbsRel of a Stage-1 checkpoint against each sample's GT, predicted (a) from the sample's
-    own image and (b) from the image of the sample half the set away (another scene, often another kind). Equal
-    figures mean the map ignores the image: then no Stage 2 can tell one scene's size or field of view from
-    another's, and its floors are the single-scale and FOV-blind rows."""
+def swapped_image_abs_rel(checkpoint: str, runs: list[str]) -> float:
+    """Held-out relative AbsRel of a Stage-1 checkpoint against each sample's GT, predicted from the image of the
+    sample half the set away (another scene, often another kind), aligned as ``python -m train.eval`` aligns.
+    Equal to the Stage-1 evaluation's own-image figure means the map ignores the image: then no Stage 2 can tell
+    one scene's size or field of view from another's, and its floors are the single-scale and FOV-blind rows."""
     import torch
 
     from sharding.stream import Stream
@@ -177,18 +177,14 @@ def image_dependence(checkpoint: str, runs: list[str]) -> tuple[float, float]:
     stream = Stream(runs)
     batches = [to_device(collate([s], 0), torch.device("cpu"))
                for s in map(stream.read_row, range(len(stream.catalogue))) if s]
-
-    def abs_rel(image_of) -> float:
-        scores = []
-        with torch.no_grad():
-            for i, batch in enumerate(batches):
-                z = model(batches[image_of(i)]["rgb"], cfg["model"]["eval_tokens"], metric=False)["points"][0, ..., 2]
-                valid, gt = batch["valid"][0], batch["depth"][0].float()
-                scores.append(depth_metrics(align_relative_depth(z, gt, valid, anchors=ANCHORS), gt, valid)[0])
-        return sum(scores) / len(scores)
-
-    n = len(batches)
-    return abs_rel(lambda i: i), abs_rel(lambda i: (i + n // 2) % n)
+    n, scores = len(batches), []
+    with torch.no_grad():
+        for i, batch in enumerate(batches):
+            other = batches[(i + n // 2) % n]["rgb"]
+            z = model(other, cfg["model"]["eval_tokens"], metric=False)["points"][0, ..., 2]
+            valid, gt = batch["valid"][0], batch["depth"][0].float()
+            scores.append(depth_metrics(align_relative_depth(z, gt, valid, anchors=ANCHORS), gt, valid)[0])
+    return sum(scores) / n
 
 
 def main() -> None:
@@ -226,7 +222,7 @@ def main() -> None:
         scores = dict(zip(jobs, pool.map(lambda job: evaluate(*job), jobs.values()), strict=True))
     scores["fov_blind_floor"] = fov_blind_floor([data["heldout"]])
     scores["scale_floors"] = scale_floors(init, [data["heldout"]])
-    scores["image_dependence"] = image_dependence(init, [data["heldout"]])
+    scores["swapped_image_abs_rel"] = swapped_image_abs_rel(init, [data["heldout"]])
     total_s = time.perf_counter() - began
     report(scores, {"data": data_s, "stage1": s1_s, **{f"stage2 {k}": v for k, v in s2_s.items()},
                     "total": total_s})
@@ -247,9 +243,8 @@ def report(scores: dict, seconds: dict) -> None:
           f"{100 * s1['ray_recovered']['pct_3deg']:9.1f}%")
     floor, fov = scores["fov_blind_floor"]
     print(f"  any FOV-blind camera (best: hFOV {fov:.1f}°)     {'':>13} {'':>11} {floor:10.2f}°")
-    own_image, other_image = scores["image_dependence"]
-    print(f"  Stage 1, relative AbsRel on its own image   {own_image:13.3f}   on another sample's image: "
-          f"{other_image:.3f} (equal: the map ignores the image)")
+    print(f"  Stage 1, relative AbsRel on its own image   {s1['relative']['abs_rel']:13.3f}   on another sample's "
+          f"image: {scores['swapped_image_abs_rel']:.3f} (equal: the map ignores the image)")
     blind, own = scores["scale_floors"]
     print(f"  Stage-1 map × the best single scale         {blind:13.3f}   (blind to each scene's size)")
     print(f"  Stage-1 map × each image's best scale       {own:13.3f}   (a perfect scale head)")
