@@ -4,9 +4,14 @@ webdataset on the same shards, every loader decoding with the same `curate.codec
 
 The corpus: ``--unique`` synthetic 640×480 samples, exported and replicated ``--copies`` times under new keys,
 curated again from the folder format into ``--shards`` shards (so building it costs a few renders, not hundreds).
-"S3" is a moto server on loopback behind `bench/s3_proxy.py`, which adds ``--delay`` (20 ms) before every
-response and counts requests and bytes; the Stream reads it through its shard cache (a fresh directory per
-round), plain webdataset streams each shard with one ``curl`` GET (the usual ``pipe:`` way).
+"S3" is moto on loopback (`bench/s3_proxy.py`), which adds ``--delay`` (20 ms) before every response and
+counts requests and bytes; the Stream reads it through its shard cache (in one process a fresh directory per
+round), plain webdataset streams each shard with one ``curl`` GET (the usual ``pipe:`` way). Loaders with 2
+DataLoader workers keep them (``persistent_workers``, as `train.data` does): each is made once, its first epoch
+(fork, S3 clients) timed and printed apart, and every round times one more epoch; the TorchStream goes on to the
+next epoch each time, its cache emptied before each, so every epoch fetches every shard, as at 10 M samples where
+the cache holds a small part (but the shards its workers fetched for that epoch's start while the last one ended,
+and still hold). The Streams' ``max_open`` is two shuffle blocks, as at scale a small part of the corpus.
 
 Printed, each with its target and PASS/FAIL: local Stream ÷ decode floor (≥ 0.9), and the same target like for
 like: the Stream with the crop ÷ the floor with the crop, and the Stream without the crop ÷ the floor (which split
@@ -15,9 +20,10 @@ check's cost (checked ÷ unchecked ≥ 0.95); Stream from S3 ÷ its own local ra
 DataLoader workers; bytes read ÷ bytes needed per epoch (≤ 1.05); TorchStream ÷ plain webdataset, 2 workers each,
 locally (≥ 1.0); catalogue requests per run (constant: ≤ 4); over ``--handle-shards`` (64) shards: open shard
 handles ≤ ``max_open`` and the cache never above ``cache_bytes``. Also printed: requests per sample, webdataset's
-figures, how long 2 workers take to their first batch locally and on S3 and the S3 ÷ local rate after it (an
-epoch here is seconds long, so the start weighs as it never does at 10 M samples), the reading process's CPU per MB
-of whole-shard downloads with and without botocore's CRC32 of the body, peak RSS per DataLoader worker, and the
+figures, the first epoch's S3 ÷ local rates, how long 2 workers take to their first batch (first and later
+epochs) locally and on S3 and the S3 ÷ local rate after it (an epoch here is about a second long, so the start
+weighs as it never does at 10 M samples), the reading process's CPU per MB of whole-shard downloads (the Stream's
+presigned GETs; s3fs with and without botocore's CRC32 of the body), peak RSS per DataLoader worker, and the
 order's locality (neighbouring samples from one scene, scenes per batch) for several ``block_bytes`` (in
 shards' worth) against the full shuffle.
 
@@ -40,6 +46,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -55,7 +62,7 @@ from curate.export import export  # noqa: E402
 from curate.run import run  # noqa: E402
 from sharding.augment import Augment, crop_resize  # noqa: E402
 from sharding.index import read_index  # noqa: E402
-from sharding.shard_io import ShardCache, shard_options  # noqa: E402
+from sharding.shard_io import ShardCache, presigned_get, shard_options  # noqa: E402
 from sharding.stream import Stream  # noqa: E402
 
 AUGMENT = Augment(512, 384, fov_scale=(0.8, 1.0), aspect_jitter=(1.0, 1.0), colour=0, blur_prob=0, jpeg_prob=0)
@@ -63,10 +70,36 @@ BATCH = 8
 BUCKET = "bench"
 
 
+STORE_PIDS: set[int] = set()  # the loopback store's process: its CPU is not the loaders'
+
+
 def cpu_seconds() -> float:
-    """CPU time of this process (all threads) and of its finished children (DataLoader workers and theirs)."""
+    """CPU time of this process (all threads), of its finished children, and of its live descendants with their
+    finished children (persistent DataLoader workers, their curl), the store's process excepted."""
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime + _live_descendants_seconds()
+
+
+def _live_descendants_seconds() -> float:
+    parent_of, ticks = {}, {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:  # gone meanwhile
+                continue
+            parent_of[int(entry)] = int(fields[1])
+            ticks[int(entry)] = sum(int(x) for x in fields[11:15])  # utime stime cutime cstime
+
+    def descends(pid: int) -> bool:
+        while pid in parent_of and pid not in STORE_PIDS:
+            pid = parent_of[pid]
+            if pid == os.getpid():
+                return True
+        return False
+
+    return sum(t for pid, t in ticks.items() if descends(pid)) / os.sysconf("SC_CLK_TCK")
 
 
 def single_threaded() -> None:
@@ -176,17 +209,34 @@ def _wds_sample(item: dict) -> dict:
     return decode_and_crop(item, int.from_bytes(item["__key__"].encode()[-4:], "little"))
 
 
-def webdataset_workers(urls: list[str], workers: int = 2) -> tuple[int, float]:
+def webdataset_workers(urls: list[str], workers: int = 2) -> Callable[[], tuple[int, float]]:
+    """One epoch of a DataLoader whose workers persist (the loader is made, and its cold first epoch run, here)."""
     import torch
 
     dataset = wds.WebDataset(urls, shardshuffle=False, empty_check=False, workersplitter=wds.split_by_worker,
                              nodesplitter=None).map(_wds_sample)
-    loader = torch.utils.data.DataLoader(dataset, batch_size=BATCH, num_workers=workers, prefetch_factor=4)
-    return _timed_epoch(loader, "rgb", f"webdataset {'S3' if urls[0].startswith('pipe:') else 'local'}")
+    loader = torch.utils.data.DataLoader(dataset, batch_size=BATCH, num_workers=workers, prefetch_factor=4,
+                                         persistent_workers=True)
+    return _persistent(loader, "rgb", f"webdataset {'S3' if urls[0].startswith('pipe:') else 'local'}")
 
 
 FIRST_BATCH: dict[str, list[float]] = {}  # loader → seconds from the DataLoader's start to its first batch, per epoch
 STEADY: dict[str, list[float]] = {}  # loader → samples/s after its first batch, per epoch
+COLD: dict[str, float] = {}  # loader → samples/s of its first epoch (workers forked, filesystems made)
+
+
+def _persistent(loader, field: str, name: str, before_epoch: Callable[[], None] = lambda: None):
+    """Run the loader's cold first epoch now (noted in COLD and FIRST_BATCH), and return a function that times
+    one more epoch of its persistent workers."""
+    before_epoch()
+    n, seconds = _timed_epoch(loader, field, f"{name} cold")
+    COLD[name] = n / seconds
+
+    def epoch() -> tuple[int, float]:
+        before_epoch()
+        return _timed_epoch(loader, field, name)
+
+    return epoch
 
 
 def _timed_epoch(loader, field: str, name: str) -> tuple[int, float]:
@@ -269,13 +319,28 @@ def private_mb() -> float:
 
 
 def torch_stream_workers(runs: list[str], memory: str | None = None, workers: int = 2, **options):
-    import torch
-
+    """As `webdataset_workers`, through `TorchStream.loader` (persistent workers, as `train.data` makes them),
+    each epoch the next one (epoch 0, 1, …). A remote run's cache is emptied before every epoch: at 10 M samples
+    the cache holds a small part of the corpus, so every epoch fetches every shard again (but the shards its
+    workers fetched for the next epoch while this one ended, which they hold)."""
     stream = Stream(runs, augment=AUGMENT, seed=0, batch_size=BATCH, **options)
     dataset = _Measured(stream, memory or tempfile.mkdtemp())
-    loader = torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=workers, prefetch_factor=4)
     where = "S3" if any(r.startswith("s3://") for r in runs) else "local"
-    return _timed_epoch(loader, "key", f"TorchStream {where}")
+    cache = options.get("cache_dir")
+    epochs = iter(range(1 << 30))
+
+    def next_epoch() -> None:  # as a training job goes from one epoch to the next
+        dataset.set_epoch(next(epochs))
+        if cache:
+            empty_cache(cache)
+
+    return _persistent(dataset.loader(workers), "key", f"TorchStream {where}", next_epoch)
+
+
+def empty_cache(directory: str) -> None:
+    for name in os.listdir(directory):
+        if name.endswith(".tar"):
+            os.unlink(os.path.join(directory, name))
 
 
 # ------------------------------------------------------------------------------------------------ reporting
@@ -335,23 +400,25 @@ def main() -> None:
             report(run_dir, small, args, work, None)
         else:
             with loopback_s3(args.delay) as store:
+                STORE_PIDS.add(store.pid)
                 report(run_dir, small, args, work, store)
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
 
-def loaders(run_dir: str, work: str, store, memory: str, block_bytes: int) -> dict:
-    """Name → a function that streams the corpus once and returns (samples, seconds)."""
+def loaders(run_dir: str, work: str, store, memory: str, order: dict) -> dict:
+    """Name → a function that streams the corpus once and returns (samples, seconds); ``order``: the Streams'
+    ``block_bytes`` and ``max_open``."""
     local_urls = [f"{run_dir}/shards/{n}" for n in shard_names(run_dir)]
     measures = {
         "floor": lambda: decode_floor(run_dir),
         "crop floor": lambda: decode_crop_floor(run_dir),
         "wds": lambda: webdataset_one(local_urls),
-        "stream": lambda: stream_one([run_dir], block_bytes=block_bytes),
-        "stream decode": lambda: stream_one([run_dir], augment=None, block_bytes=block_bytes),
-        "unchecked": lambda: stream_one([run_dir], verify=False, block_bytes=block_bytes),
-        "wds2": lambda: webdataset_workers(local_urls),
-        "torch2": lambda: torch_stream_workers([run_dir], block_bytes=block_bytes),
+        "stream": lambda: stream_one([run_dir], **order),
+        "stream decode": lambda: stream_one([run_dir], augment=None, **order),
+        "unchecked": lambda: stream_one([run_dir], verify=False, **order),
+        "wds2": webdataset_workers(local_urls),
+        "torch2": torch_stream_workers([run_dir], **order),
     }
     if store is not None:
         remote, presigned = upload(store, run_dir, BUCKET)
@@ -359,11 +426,11 @@ def loaders(run_dir: str, work: str, store, memory: str, block_bytes: int) -> di
         options = store.storage_options()
         measures.update({
             "s3 stream": lambda: stream_one([remote], cache_dir=tempfile.mkdtemp(dir=work), storage_options=options,
-                                            block_bytes=block_bytes),
+                                            **order),
             "s3 wds": lambda: webdataset_one(urls),
-            "s3 torch2": lambda: torch_stream_workers([remote], memory, cache_dir=tempfile.mkdtemp(dir=work),
-                                                      storage_options=options, block_bytes=block_bytes),
-            "s3 wds2": lambda: webdataset_workers(urls)})
+            "s3 torch2": torch_stream_workers([remote], memory, cache_dir=tempfile.mkdtemp(dir=work),
+                                              storage_options=options, **order),
+            "s3 wds2": webdataset_workers(urls)})
     return measures
 
 
@@ -372,9 +439,12 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
     memory = os.path.join(work, "memory")
     os.makedirs(memory)
     block_bytes = int(args.block_shards * Stream([run_dir], decode=False).catalogue.shard_bytes.mean())
+    order = {"block_bytes": block_bytes, "max_open": 2 * args.block_shards}
     print(f"Stream order: shuffle blocks of {args.block_shards} shards' worth (stream.block_bytes={block_bytes}; "
-          "the default 4 GiB is 8 shards of 512 MB)")
-    measures = loaders(run_dir, work, store, memory, block_bytes)
+          f"the default 4 GiB is 8 shards of 512 MB), stream.max_open={order['max_open']} (two blocks: as at "
+          "scale, the window holds a small part of the corpus, where the default 32 would hold all of this one "
+          "and workers that prefetch into the next epoch would never fetch a shard again)")
+    measures = loaders(run_dir, work, store, memory, order)
     rates = {name: [] for name in measures}
     cpu_rates = {name: [] for name in measures}
     traffic = {name: [] for name in measures}
@@ -455,16 +525,23 @@ def report_s3(run_dir: str, args, store, rates, traffic, ratio, memory: str) -> 
               f"{per_sample:17.3f}")
     print(f"  Stream from S3 ÷ local, one process: {ratio('s3 stream', 'stream'):.2f} "
           f"{verdict(ratio('s3 stream', 'stream'), 0.9)}")
-    print(f"  TorchStream from S3 ÷ local, 2 workers: {ratio('s3 torch2', 'torch2'):.2f} "
-          f"{verdict(ratio('s3 torch2', 'torch2'), 0.9)}")
+    print(f"  TorchStream from S3 ÷ local, 2 persistent workers, an epoch after the first (the cache emptied): "
+          f"{ratio('s3 torch2', 'torch2'):.2f} {verdict(ratio('s3 torch2', 'torch2'), 0.9)}")
+    print(f"  the first epoch (workers forked, each making its S3 client; one run, not a median): TorchStream "
+          f"{COLD['TorchStream S3'] / COLD['TorchStream local']:.2f}, webdataset "
+          f"{COLD['webdataset S3'] / COLD['webdataset local']:.2f}")
     print(f"  bytes read ÷ needed, Stream one process: {read['stream']:.3f} {verdict(read['stream'], 1.05, False)}; "
-          f"2 workers: {read['torch2']:.3f} {verdict(read['torch2'], 1.05, False)}")
+          f"2 workers: {read['torch2']:.3f} {verdict(read['torch2'], 1.05, False)} (below 1 where a shard an epoch "
+          "ends with is one the next epoch opens with: held across the boundary, it is not fetched again; with "
+          f"{len(shard_names(run_dir))} shards that is often, with 4,000 rarely)")
     print(f"  catalogue requests per run: {catalogue_requests} {verdict(catalogue_requests, 4, False)}")
     first = {name: statistics.median(times) for name, times in FIRST_BATCH.items()}
-    print(f"  first batch after (2 workers: fork, filesystems, first fetches; medians): TorchStream "
-          f"{first['TorchStream local']:.2f} s local, {first['TorchStream S3']:.2f} s S3; webdataset "
-          f"{first['webdataset local']:.2f} s local, {first['webdataset S3']:.2f} s S3 (an epoch "
-          f"here is {len(Stream([run_dir], decode=False).catalogue)} samples: at 10 M samples the start is nothing)")
+    for when, tag in (("the first epoch: fork, filesystems, first fetches", " cold"), ("later epochs", "")):
+        print(f"  first batch after ({when}): TorchStream {first[f'TorchStream local{tag}']:.2f} s local, "
+              f"{first[f'TorchStream S3{tag}']:.2f} s S3; webdataset {first[f'webdataset local{tag}']:.2f} s local, "
+              f"{first[f'webdataset S3{tag}']:.2f} s S3")
+    print(f"  (an epoch here is {len(Stream([run_dir], decode=False).catalogue)} samples: at 10 M samples the "
+          "start is nothing)")
     steady = {name: statistics.median(x / y for x, y in zip(STEADY[f"{name} S3"], STEADY[f"{name} local"], strict=True))
               for name in ("TorchStream", "webdataset")}
     print(f"  after the first batch, S3 ÷ local, 2 workers: TorchStream {steady['TorchStream']:.2f}, webdataset "
@@ -480,28 +557,39 @@ def report_s3(run_dir: str, args, store, rates, traffic, ratio, memory: str) -> 
 
 
 def report_fetch_cpu(store, run_dir: str, work: str, rounds: int = 3) -> None:
-    """CPU time of this process per MB of whole-shard downloads (``fs.get_file``, as the Stream's prefetch threads
-    fetch), with botocore's whole-body CRC32 check (the options as given) and without it (`shard_options`, what a
-    Stream that checks every sample's crc32 uses); each filesystem is made and warmed by one fetch first."""
+    """CPU time of this process per MB of whole-shard downloads: the Stream's presigned GET (`presigned_get`),
+    and s3fs's ``get_file`` (the Stream's fallback) with botocore's whole-body CRC32 check (the options as
+    given) and without it (`shard_options`, what a Stream that checks every sample's crc32 uses); each
+    filesystem is made and warmed by one fetch first."""
     import fsspec
 
     names = shard_names(run_dir)
-    megabytes = sum(os.path.getsize(os.path.join(run_dir, "shards", n)) for n in names) / 2**20
-    cpu = {"kept": [], "skipped": []}
+    sizes = {n: os.path.getsize(os.path.join(run_dir, "shards", n)) for n in names}
+    megabytes = sum(sizes.values()) / 2**20
     systems = {"kept": store.storage_options(), "skipped": shard_options(store.storage_options())}
     systems = {k: fsspec.filesystem("s3", skip_instance_cache=True, **o) for k, o in systems.items()}
     target = os.path.join(tempfile.mkdtemp(dir=work), "shard")
-    for fs in systems.values():
-        fs.get_file(f"{BUCKET}/RUN/shards/{names[0]}", target)
+
+    def presigned(name: str) -> None:
+        fs = systems["skipped"]
+        with open(target, "wb", buffering=0) as f:
+            presigned_get(fs.url(f"{BUCKET}/RUN/shards/{name}", expires=600), f.fileno(), sizes[name] + 1)
+
+    fetches = {"presigned": presigned, **{k: (lambda n, fs=fs: fs.get_file(f"{BUCKET}/RUN/shards/{n}", target))
+                                          for k, fs in systems.items()}}
+    cpu = {k: [] for k in fetches}
+    for fetch in fetches.values():
+        fetch(names[0])
     for _ in range(rounds):
-        for key, fs in systems.items():
+        for key, fetch in fetches.items():
             started = cpu_seconds()
             for name in names:
-                fs.get_file(f"{BUCKET}/RUN/shards/{name}", target)
+                fetch(name)
             cpu[key].append((cpu_seconds() - started) * 1000 / megabytes)
-    kept, skipped = statistics.median(cpu["kept"]), statistics.median(cpu["skipped"])
-    print(f"  whole-shard fetch CPU in the reading process: {skipped:.2f} ms/MB without botocore's CRC32 of the "
-          f"body (the Stream's, its samples crc32-checked), {kept:.2f} ms/MB with it ({skipped / kept:.2f}×)")
+    ms = {k: statistics.median(v) for k, v in cpu.items()}
+    print(f"  whole-shard fetch CPU in the reading process (ms/MB): the Stream's presigned GET {ms['presigned']:.2f}; "
+          f"s3fs get_file (its fallback) {ms['skipped']:.2f} without botocore's CRC32 of the body, {ms['kept']:.2f} "
+          "with it")
 
 
 def report_handles(runs: list[str], where: str, work: str, storage_options: dict | None = None) -> None:

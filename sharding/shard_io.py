@@ -8,14 +8,26 @@ and file descriptors.
 **Local shards** are read in place, one ``os.pread`` per sample, through at most ``max_open`` descriptors (the
 least recently used is closed first).
 
-**Remote shards** are fetched whole (``fs.get_file``: one streamed GET on S3 up to s3fs's block size, parallel
-parts above it), by at most ``prefetch`` background threads, in the order in which the process's schedule will
-first need them (`ShardReader.want`), into the cache directory; samples are then read from the local copy. Each
-byte is fetched once per epoch per cache directory. At most ``max_open`` shards are held per process: the ones
-being read and the next ones fetched. A shard outside that window (more live shards than ``max_open``, or a
-sample read outside the schedule by ``Stream.read_row``), and a shard that the cache has no room for, is read by
-one ranged request per sample instead, never by a read-ahead that re-fetches the rest of the shard. When the
-reader's caller checks every sample's crc32, botocore does not also check each whole shard's (`shard_options`).
+**Remote shards** are fetched whole, by at most ``prefetch`` background threads, in the order in which the
+process's schedule will first need them (`ShardReader.want`), into the cache directory; samples are then read from
+the local copy. Each byte is fetched once per epoch per cache directory. At most ``max_open`` shards are held per
+process: the ones being read and the next ones fetched. A shard outside that window (more live shards than
+``max_open``, or a sample read outside the schedule by ``Stream.read_row``), and a shard that the cache has no room
+for, is read by one ranged request per sample instead, never by a read-ahead that re-fetches the rest of the shard.
+
+**How a shard is fetched.** On S3, by one GET of a presigned URL (`presigned_get`): s3fs signs it, and ``urllib``
+streams the body in 1 MiB ``readinto`` calls, which release the GIL. A sample whose bytes have landed is read
+while the rest of its shard is still arriving (`_Landed`), so the first batch waits for one request, not for
+whole shards. On the cores that decode, this path costs the reading process 0.2–0.5 ms of Python per MB, against
+1.4–1.6 ms for s3fs's ``get_file`` (64 KiB awaits through aiobotocore); `bench/loader_throughput.py` prints both.
+``fs.get_file`` (parallel parts above s3fs's block size) is used instead:
+- for other stores;
+- where the options change what a GET must send (``requester_pays``, ``s3_additional_kwargs``,
+  ``version_aware``);
+- for a shard whose presigned GET fails, and, after any failure but a missing object, for every later shard of
+  that run (an endpoint that needs s3fs's own TLS or proxy settings, say).
+When the reader's caller checks every sample's crc32, botocore does not also check each whole shard's
+(`shard_options`).
 
 **The cache** (`ShardCache`) is shared by every process that names the same directory (the DataLoader workers of
 a rank, the ranks of a node): a shard is downloaded once, by the first process that claims it, and read by all.
@@ -34,6 +46,8 @@ import hashlib
 import os
 import threading
 import time
+import urllib.error
+import urllib.request
 from collections import Counter, OrderedDict
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -43,6 +57,10 @@ from sharding.catalogue import Catalogue, filesystem, is_s3
 
 PART = ".part"
 SHARD_SUFFIX = ".tar"
+GET_CHUNK = 1 << 20  # bytes per readinto of a presigned GET's body
+PRESIGNED_SECONDS = 3600  # a URL is signed just before its one GET
+GET_TIMEOUT = 60  # seconds a presigned GET's socket may wait on the store
+CHANGES_A_GET = ("requester_pays", "s3_additional_kwargs", "version_aware")  # s3fs options a presigned GET lacks
 
 
 def cache_name(sha256: str, size: int, url: str) -> str:
@@ -222,6 +240,68 @@ def shard_options(storage_options: dict | None) -> dict:
     return options
 
 
+def presigned_get(url: str, fd: int, limit: int, landed: _Landed | None = None) -> int:
+    """Stream the body of a GET of ``url`` into ``fd`` from offset 0, at most ``limit`` bytes (a body longer
+    than that is cut there: the caller compares the size it expected); returns the bytes written. Raises
+    ``urllib.error.HTTPError`` (``code`` 404: no such object) or another ``OSError``."""
+    buffer = memoryview(bytearray(GET_CHUNK))
+    written = 0
+    with urllib.request.urlopen(urllib.request.Request(url), timeout=GET_TIMEOUT) as response:
+        while written < limit:
+            got = response.readinto(buffer[: min(GET_CHUNK, limit - written)])
+            if not got:
+                break
+            os.pwrite(fd, buffer[:got], written)
+            written += got
+            if landed is not None:
+                landed.advance(written)
+    return written
+
+
+class _Landed:
+    """How much of a shard this process's download has written so far (in order, from byte 0), so that a
+    sample whose bytes are all there is read before the download ends. Reads and the closing of the read
+    descriptor happen under one lock, so a read never meets a closed (or reused) descriptor."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._fd: int | None = None
+        self._written = 0
+        self._ended = False
+
+    def begin(self, path: str) -> None:
+        """(The download.) Bytes start arriving in the file ``path``."""
+        fd = os.open(path, os.O_RDONLY)
+        with self._cond:
+            if self._ended:
+                os.close(fd)
+            else:
+                self._fd = fd
+
+    def advance(self, written: int) -> None:
+        with self._cond:
+            self._written = written
+            self._cond.notify_all()
+
+    def end(self) -> None:
+        """(The download, when it stops, whatever the outcome.) No more reads through here."""
+        with self._cond:
+            self._ended = True
+            if self._fd is not None:
+                os.close(self._fd)
+                self._fd = None
+            self._cond.notify_all()
+
+    def read(self, offset: int, size: int) -> bytes | None:
+        """The bytes ``[offset, offset + size)`` once they have landed; None if the download ends first."""
+        end = offset + size
+        with self._cond:
+            self._cond.wait_for(lambda: self._ended or (self._fd is not None and self._written >= end))
+            if self._ended:
+                return None
+            return os.pread(self._fd, size, offset)
+
+
 class ShardReader:
     """One process's reads of a catalogue's shards (see the module docstring). Not shared across processes."""
 
@@ -239,8 +319,11 @@ class ShardReader:
         self._local_fds: OrderedDict[int, int] = OrderedDict()
         self._held: OrderedDict[int, int] = OrderedDict()
         self._pending: dict[int, Future] = {}
+        self._landed: dict[int, _Landed] = {}  # shard → its download's progress, while its fetch is pending
+        self._presign: dict[int, bool] = {}  # run → whether its shards are fetched by presigned GETs
         self._submitted: dict[int, int] = {}  # shard → releases seen when its fetch was submitted
         self._uncached: dict[int, int] = {}  # shard → releases seen when the cache had no room for it
+        self._failed: set[int] = set()  # shards whose fetch raised (the stream skips their samples)
         self._releases = 0
         self._sizes: dict[int, int] = {}
         self._pool: ThreadPoolExecutor | None = None
@@ -281,6 +364,13 @@ class ShardReader:
         fs, path, local = self._where(shard)
         if local:
             return os.pread(self._local_fd(shard, path), size, offset)
+        if shard in self._pending and not self._pending[shard].done() and shard in self._landed:
+            started = time.perf_counter()
+            data = self._landed[shard].read(offset, size)
+            self._note_wait(started)
+            if data is not None:
+                self._count("early_reads", 1)
+                return data
         fd = self._held_fd(shard)
         if fd is not None:
             return os.pread(fd, size, offset)
@@ -302,19 +392,28 @@ class ShardReader:
         if shard in self._held:
             return self._held[shard]
         future = self._pending.pop(shard, None)
+        self._landed.pop(shard, None)
         if future is None:
             return None
         if not future.done():
             started = time.perf_counter()
             concurrent.futures.wait([future])
-            self._count("waits", 1)
-            self._count("wait_ms", round((time.perf_counter() - started) * 1000))
-        fd = future.result()  # a failed fetch (missing shard …) raises here, for the sample that needed it
+            self._note_wait(started)
+        if future.exception() is not None:  # a missing shard …: raised for the sample that needed it, not refetched
+            self._failed.add(shard)
+        fd = future.result()
         if fd is None:
             self._uncached[shard] = self._submitted.get(shard, self._releases)
             return None
         self._held[shard] = fd
         return fd
+
+    def _note_wait(self, started: float) -> None:
+        """Count a wait of the decode loop for bytes still in flight (one of a millisecond or more)."""
+        waited = time.perf_counter() - started
+        if waited >= 1e-3:
+            self._count("waits", 1)
+            self._count("wait_ms", round(waited * 1000))
 
     # ------------------------------------------------------------------------------------------- prefetch
 
@@ -328,8 +427,10 @@ class ShardReader:
             self._releases += 1
         for shard in [s for s, f in self._pending.items() if s not in target and (f.done() or f.cancel())]:
             _close_result(self._pending.pop(shard))
+            self._landed.pop(shard, None)
         for shard in [s for s, f in self._pending.items() if f.done() and f.exception() is None and f.result() is None]:
             self._pending.pop(shard)
+            self._landed.pop(shard, None)
             self._uncached[shard] = self._submitted.get(shard, self._releases)
         # a shard the cache had no room for is tried again once this process has released one
         self._uncached = {s: r for s, r in self._uncached.items() if s in target and r == self._releases}
@@ -337,9 +438,10 @@ class ShardReader:
         for shard in shards:
             if in_flight >= self.prefetch or len(self._held) + len(self._pending) >= self.max_open:
                 break
-            if shard in self._held or shard in self._pending or shard in self._uncached:
+            if shard in self._held or shard in self._pending or shard in self._uncached or shard in self._failed:
                 continue
-            self._pending[shard] = self._threads().submit(self._fetch, shard)
+            self._landed[shard] = _Landed()
+            self._pending[shard] = self._threads().submit(self._fetch, shard, self._landed[shard])
             self._submitted[shard] = self._releases
             in_flight += 1
 
@@ -357,27 +459,61 @@ class ShardReader:
         cat = self.catalogue
         return cache_name(cat.shard_sha256[shard], size, cat.shard_url(shard))
 
-    def _fetch(self, shard: int) -> int | None:
+    def _fetch(self, shard: int, landed: _Landed) -> int | None:
         """(A prefetch thread.) The held descriptor of the shard's cached copy, downloading it if needed."""
         fs, path, _ = self._where(shard)
         expected = int(self.catalogue.shard_bytes[shard])
         if expected < 0:
             expected = self.size(shard)
         name = self._cache_name(shard, expected)
+        run = int(self.catalogue.shard_run[shard])
 
         def download(target: str) -> None:
+            if self._presigned(run):
+                written = self._get_presigned(run, fs, path, target, expected, landed)
+                if written is not None:
+                    self._count("fetches", 1)
+                    self._count("fetched_bytes", written)
+                    return
+            landed.end()  # s3fs rewrites the file from its start: no reads of it until it is complete
             fs.get_file(path, target)
             self._count("fetches", 1)
             self._count("fetched_bytes", os.path.getsize(target))
 
-        fd = self.cache().acquire(name, expected, download)
+        try:
+            fd = self.cache().acquire(name, expected, download)
+        finally:
+            landed.end()
         if fd is not None and os.fstat(fd).st_size != expected:  # the stored shard is not what the index says:
             self.cache().remove(name)  # read what it has (the samples' checks name the damage), never reuse it
         return fd
 
+    def _presigned(self, run: int) -> bool:
+        if run not in self._presign:
+            options = self.storage_options or {}
+            self._presign[run] = (is_s3(self.catalogue.run_roots[run])
+                                  and not any(options.get(key) for key in CHANGES_A_GET))
+        return self._presign[run]
+
+    def _get_presigned(self, run: int, fs, path: str, target: str, expected: int, landed: _Landed) -> int | None:
+        """Bytes written by one presigned GET of the shard into ``target``; None when it failed (the caller falls
+        back to s3fs, which has its own retries and error mapping). Any failure but a missing object turns the
+        run's presigned GETs off in this process."""
+        try:
+            with open(target, "r+b", buffering=0) as f:
+                landed.begin(target)
+                return presigned_get(fs.url(path, expires=PRESIGNED_SECONDS), f.fileno(), expected + 1, landed)
+        except Exception as exc:  # noqa: BLE001 - TLS, proxies, throttling …: s3fs gets its chance
+            self._count("presigned_failures", 1)
+            if not (isinstance(exc, urllib.error.HTTPError) and exc.code == 404):
+                self._presign[run] = False
+            return None
+
     def forget(self, shard: int) -> None:
         """A sample of this shard's cached copy failed its check: drop the copy so no later reader trusts it."""
         if not self.is_local(shard) and (shard in self._held or shard in self._pending):
+            if shard in self._pending:  # read before its download ended: remove the copy once it is published
+                concurrent.futures.wait([self._pending[shard]])
             self.cache().remove(self._cache_name(shard, int(self.catalogue.shard_bytes[shard])))
 
     def _count(self, name: str, amount: int) -> None:
@@ -396,6 +532,7 @@ class ShardReader:
         for future in list(self._pending.values()):
             _close_result(future, wait=True)
         self._pending.clear()
+        self._landed.clear()
         while self._local_fds:
             os.close(self._local_fds.popitem()[1])
 

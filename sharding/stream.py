@@ -46,6 +46,7 @@ raises instead. With ``decode=False`` (listing only) a sample is still checked t
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import tempfile
@@ -488,26 +489,60 @@ class Stream:
                 raise StreamError(f"state was saved with {name}={state[name]!r}, this stream has {value!r}")
         self.epoch, self.next_batch = state["epoch"], state["next_batch"]
 
-    def batches(self, worker: int = 0, num_workers: int = 1) -> Iterator[tuple[int, list[dict]]]:
-        """(batch index, samples) of this rank from ``next_batch`` on, for one of ``num_workers`` workers."""
+    def batches(self, worker: int = 0, num_workers: int = 1, follow_on: bool = False
+                ) -> Iterator[tuple[int, list[dict]]]:
+        """(batch index, samples) of this rank from ``next_batch`` on, for one of ``num_workers`` workers.
+
+        ``follow_on``: this process goes on to the next epoch from its start (a persistent DataLoader worker), so
+        the prefetch window does not stop at the epoch's end. Once this epoch's shards leave room among the
+        ``max_open``, the shards of the next epoch's first block (about ``block_bytes``) are fetched too, and they
+        stay held when this epoch ends (released at the next epoch's first batch if it is another one); the
+        next epoch then starts without waiting for the store."""
         schedule = self.schedule()
         reader = self._reader()
         prefetch = self.decode and not all(reader.is_local(int(s)) for s in self._first_shard_per_run())
         planned = ((b, self.positions(b)) for b in range(self.next_batch + worker, len(self), num_workers))
-        ahead = _Lookahead(planned, lambda p: self.rows_at(p, schedule), self.catalogue.shard,
-                           self.options.max_open if prefetch else 0)
+        window = self.options.max_open if prefetch else 0
+        ahead = _Lookahead(planned, lambda p: self.rows_at(p, schedule), self.catalogue.shard, window)
+        following: list[int] | None = None  # the next epoch's first shards, found once room appears
+        ended = False
         try:
             for batch, positions, rows in ahead:  # the DataLoader asks worker 0 first
                 if prefetch:
-                    reader.want(ahead.upcoming())
+                    upcoming = ahead.upcoming()
+                    if follow_on and len(upcoming) < window:
+                        following = following if following is not None else self._first_shards(
+                            self.epoch + 1, worker, num_workers, window)
+                        upcoming += [s for s in following if s not in set(upcoming)]
+                    reader.want(upcoming)
                 samples = [s for s in (self._sample(int(row), int(pos)) for row, pos in zip(rows, positions,
                                                                                            strict=True))
                            if s is not None]
                 if num_workers == 1:
                     self.next_batch = batch + 1
                 yield batch, samples
+            ended = True
         finally:
-            reader.release()
+            if ended and following:
+                reader.want(following)
+            else:
+                reader.release()
+
+    def _first_shards(self, epoch: int, worker: int, num_workers: int, count: int) -> list[int]:
+        """The shards, in order of first use, of this worker's batches of ``epoch`` from its start, until they
+        make up a shuffle block (``block_bytes``; ``prefetch`` shards for the full shuffle), at most ``count``:
+        a planning pass over at most ``_LOOKAHEAD_SAMPLES`` positions, nothing is read."""
+        view = copy.copy(self)  # the same stream at another epoch: its own order and draw caches
+        view.epoch, view._order, view._draw_blocks = epoch, None, {}
+        schedule = view.schedule()
+        planned = ((b, view.positions(b)) for b in range(worker, len(view), num_workers))
+        ahead = _Lookahead(planned, lambda p: view.rows_at(p, schedule), self.catalogue.shard, count)
+        ahead._fill()
+        shards = ahead.upcoming()
+        if not self.options.block_bytes:
+            return shards[: self.options.prefetch]
+        reach = np.cumsum(self._shard_bytes()[np.asarray(shards, np.int64)])
+        return shards[: int(np.searchsorted(reach, self.options.block_bytes)) + 1]
 
     def __iter__(self) -> Iterator[dict]:
         for _, samples in self.batches():

@@ -29,8 +29,9 @@ def make_stream(cfg: dict, rank: int = 0, world: int = 1) -> TorchStream:
 
 
 def make_loader(dataset: TorchStream, workers: int, pin_memory: bool) -> DataLoader:
-    return DataLoader(dataset, batch_size=None, num_workers=workers, pin_memory=pin_memory,
-                      prefetch_factor=4 if workers else None, persistent_workers=False)
+    """One loader for the whole job: its workers persist across epochs (each keeps its filesystems and shard
+    cache handles; see `sharding.torch_stream`), iterate it once per epoch."""
+    return dataset.loader(workers, pin_memory=pin_memory)
 
 
 def to_device(batch: dict, device: torch.device) -> dict:

@@ -259,8 +259,9 @@ def train(cfg: dict, out_dir: str) -> dict:
     stream_state = dataset.state_dict()
     first_step = step
     model.train()
+    loader = make_loader(dataset, cfg["data"]["workers"], device.type == "cuda")
     while step < cfg["max_steps"]:
-        iterator = iter(make_loader(dataset, cfg["data"]["workers"], device.type == "cuda"))
+        iterator = iter(loader)
         tick = time.perf_counter()
         for batch in iterator:
             fetched = time.perf_counter()
@@ -305,7 +306,7 @@ def train(cfg: dict, out_dir: str) -> dict:
             if step >= cfg["max_steps"] or out_of_time:
                 break
         else:  # the epoch ran out: the next one reshuffles
-            dataset.stream.set_epoch(dataset.stream.epoch + 1)
+            dataset.set_epoch(dataset.stream.epoch + 1)
             stream_state = dataset.state_dict()
             continue
         break

@@ -102,3 +102,107 @@ def test_a_failed_download_leaves_nothing_behind(tmp_path):
     with pytest.raises(FileNotFoundError):
         cache.acquire(cache_name("", 100, "s"), 100, broken)
     assert cache.usage() == 0 and [p for p in os.listdir(tmp_path) if not p.startswith(".")] == []
+
+
+# ------------------------------------------------------------------------ presigned GETs, reads as bytes land
+
+
+class _SlowBody:
+    """A real HTTP server on loopback whose one object is sent in two halves: the second only once ``go`` is
+    set. Its Content-Length says ``claimed`` bytes (a body that ends early, or that runs on past what the
+    reader allows, is how a damaged or replaced object reaches a reader)."""
+
+    def __init__(self, body: bytes, claimed: int | None = None) -> None:
+        from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+        self.go = threading.Event()
+        outer = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_GET(self):  # noqa: N802 - http.server's name
+                self.send_response(200)
+                self.send_header("Content-Length", str(len(body) if claimed is None else claimed))
+                self.end_headers()
+                half = len(body) // 2
+                self.wfile.write(body[:half])
+                self.wfile.flush()
+                outer.go.wait(10)
+                self.wfile.write(body[half:])
+
+            def log_message(self, *args):
+                pass
+
+        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        threading.Thread(target=self.server.serve_forever, daemon=True).start()
+        self.url = f"http://127.0.0.1:{self.server.server_address[1]}/shard.tar"
+
+    def close(self) -> None:
+        self.go.set()
+        self.server.shutdown()
+        self.server.server_close()
+
+
+def _download_in_thread(url: str, path: str, limit: int, landed):
+    from sharding.shard_io import presigned_get
+
+    result = {}
+
+    def run():
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            landed.begin(path)
+            result["written"] = presigned_get(url, fd, limit, landed)
+        except Exception as exc:  # noqa: BLE001 - the test reads it
+            result["error"] = exc
+        finally:
+            landed.end()
+            os.close(fd)
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    return thread, result
+
+
+def test_a_sample_is_read_as_soon_as_its_bytes_land_before_the_rest_of_the_shard(tmp_path):
+    from sharding.shard_io import _Landed
+
+    body = os.urandom(3 << 20)  # three GET_CHUNKs: the first half lands while the server holds the second back
+    server = _SlowBody(body)
+    try:
+        landed = _Landed()
+        thread, result = _download_in_thread(server.url, str(tmp_path / "s.tar.part"), len(body) + 1, landed)
+        assert landed.read(1000, 5000) == body[1000:6000]  # returned while the server still holds the rest
+        assert not server.go.is_set() and thread.is_alive()
+        server.go.set()
+        assert landed.read(len(body) - 100, 100) in (body[-100:], None)  # the tail, or the download had ended
+        thread.join(10)
+        assert result == {"written": len(body)}
+        assert (tmp_path / "s.tar.part").read_bytes() == body
+        assert landed.read(0, 10) is None  # ended: later reads go to the complete, held copy
+    finally:
+        server.close()
+
+
+def test_a_body_past_the_limit_is_cut_and_a_short_one_ends_every_waiting_read(tmp_path):
+    from sharding.shard_io import _Landed
+
+    body = os.urandom(100_000)
+    server = _SlowBody(body)
+    server.go.set()
+    try:
+        landed = _Landed()
+        thread, result = _download_in_thread(server.url, str(tmp_path / "long.part"), 60_001, landed)
+        thread.join(10)
+        assert result == {"written": 60_001} and os.path.getsize(tmp_path / "long.part") == 60_001
+    finally:
+        server.close()
+    short = _SlowBody(body, claimed=200_000)  # the connection closes 100,000 bytes short of its length
+    short.go.set()
+    try:
+        landed = _Landed()
+        thread, result = _download_in_thread(short.url, str(tmp_path / "short.part"), 200_001, landed)
+        assert landed.read(150_000, 10) is None  # never lands: the waiting read ends with the download
+        thread.join(10)
+        assert "error" in result or result.get("written") == 100_000
+    finally:
+        short.close()

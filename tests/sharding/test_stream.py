@@ -201,6 +201,44 @@ def test_torch_wrapper_hands_out_batches_in_order_across_workers(two_runs):
     assert [b["key"] for b in tail] == [b["key"] for b in batches[3:]]
 
 
+def test_persistent_workers_start_each_epoch_where_the_main_process_says(two_runs):
+    """Workers that outlive an epoch hold a copy of the stream made when they were forked: the epoch and the
+    resume point set afterwards in the main process must still reach them."""
+    torch = pytest.importorskip("torch")
+    from sharding.torch_stream import TorchStream
+
+    def stream():
+        return Stream([two_runs[0]], batch_size=3, seed=2, augment=Augment(32, 24))
+
+    def expected(epoch, start=0):
+        reference = stream()
+        reference.set_epoch(epoch)
+        return [[s["key"] for s in batch] for _, batch in reference.batches()][start:]
+
+    dataset = TorchStream(stream())
+    loader = dataset.loader(num_workers=2)
+    assert loader.persistent_workers
+    assert [b["key"] for b in loader] == expected(0)
+    workers = loader._iterator._workers
+    dataset.set_epoch(1)
+    assert [b["key"] for b in loader] == expected(1) != expected(0)
+    dataset.load_state_dict(dataset.state_after(2))  # resume inside epoch 1
+    assert [b["key"] for b in loader] == expected(1, start=3)
+    dataset.stream.set_epoch(2)  # set on the stream itself: the loader hands it over when the epoch starts
+    assert [b["key"] for b in loader] == expected(2)
+    assert loader._iterator._workers == workers and all(w.is_alive() for w in workers)  # never forked again
+    single = TorchStream(stream())  # one worker: its copy of the stream counts the batches it made itself
+    one = single.loader(num_workers=1)
+    assert [b["key"] for b in one] == expected(0)
+    single.set_epoch(1)
+    assert [b["key"] for b in one] == expected(1)
+    assert [b["key"] for b in one] == expected(1)  # iterated again as it is: the same epoch again
+    direct = TorchStream(stream())  # a stream changed directly, then forked: its workers keep what they were given
+    direct.stream.load_state_dict({**direct.state_dict(), "epoch": 1, "next_batch": 2})
+    plain = torch.utils.data.DataLoader(direct, batch_size=None, num_workers=2)
+    assert [b["key"] for b in plain] == expected(1, start=2)
+
+
 # ------------------------------------------------------------------------------------- shard-local order, I/O
 
 
@@ -395,6 +433,7 @@ def test_a_run_on_s3_streams_like_the_local_one_fetching_each_shard_once(s3, man
     stats = stream.io_stats()
     assert stats["fetches"] == 9 and stats.get("range_requests", 0) == 0 and stats["open_handles"] == 0
     assert stats["fetched_bytes"] == int(stream.catalogue.shard_bytes.sum())
+    assert stream._reader()._presign == {0: True} and "presigned_failures" not in stats  # one signed GET each
     again = remote("cache", 1 << 20)
     assert len(list(again)) == 18 and again.io_stats().get("fetches", 0) == 0  # all from the shared cache
     small = remote("small", 70_000)  # room for two shards: the block being read, shards evicted behind it
@@ -409,6 +448,20 @@ def test_a_run_on_s3_streams_like_the_local_one_fetching_each_shard_once(s3, man
     with pytest.warns(UserWarning, match="the shard is missing"):
         assert len(list(gone)) == 18 - len({e["key"] for e in gone.errors}) > 0
     assert {os.path.basename(e["shard"]) for e in gone.errors} == {os.path.basename(victim)}
+    # the signed GET's 404 fell back to s3fs (which named it missing); the other shards kept their signed GETs
+    assert gone.io_stats()["presigned_failures"] == 1 and gone._reader()._presign == {0: True}
+
+
+def test_s3_options_that_change_a_get_are_fetched_by_s3fs_with_them(s3, many_shards, tmp_path):
+    """A presigned URL carries no ``RequestPayer`` (nor SSE-C keys, nor a version): runs whose options set them
+    are fetched by s3fs, which sends them."""
+    env, fs = s3
+    fs.put(many_shards + "/", "curate-test/RUN/", recursive=True)
+    local = [s["key"] for s in Stream([many_shards], seed=4)]
+    stream = Stream(["s3://curate-test/RUN"], seed=4, cache_dir=str(tmp_path / "cache"),
+                    storage_options={**s3_options(env), "requester_pays": True})
+    assert [s["key"] for s in stream] == local
+    assert stream._reader()._presign == {0: False} and stream.io_stats()["fetches"] == 9
 
 
 def test_shards_whose_samples_are_crc_checked_are_not_checksummed_again_in_transit(s3, many_shards, tmp_path):
@@ -452,6 +505,69 @@ def test_torch_stream_with_two_dataloader_workers_reads_s3(s3, many_shards, tmp_
     assert [b["key"] for b in batches] == [b["key"] for b in local]
     assert all(torch.equal(a["rgb"], b["rgb"]) and a["errors"] == [] for a, b in zip(batches, local, strict=True))
     assert len(os.listdir(tmp_path / "cache")) > 9  # the two workers shared one cache: 9 shards (+ lock files)
+
+
+def _held_by_another_process(directory) -> set[str]:
+    import fcntl
+
+    held = set()
+    for name in os.listdir(directory):
+        if name.endswith(".tar"):
+            fd = os.open(os.path.join(directory, name), os.O_RDONLY)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                held.add(name)
+            finally:
+                os.close(fd)
+    return held
+
+
+def test_persistent_s3_workers_hold_the_next_epochs_first_block_when_an_epoch_ends(s3, many_shards, tmp_path):
+    """A StreamLoader's workers fetch the shards the next epoch opens with while this epoch ends (each worker
+    the block its own first batches of epoch + 1 read), so the next epoch does not start by waiting for the
+    store; another epoch set meanwhile is read just as exactly."""
+    pytest.importorskip("torch")
+    import time
+
+    from sharding.shard_io import cache_name
+    from sharding.torch_stream import TorchStream
+
+    env, fs = s3
+    fs.put(many_shards + "/", "curate-test/RUN/", recursive=True)
+    block = 2 * max(shard_bytes(many_shards).values())
+
+    def make(run, **kw):
+        return Stream([run], batch_size=3, seed=5, augment=Augment(32, 24), block_bytes=block, max_open=4, **kw)
+
+    def expected(epoch):
+        reference = make(many_shards)
+        reference.set_epoch(epoch)
+        return [[s["key"] for s in batch] for _, batch in reference.batches()]
+
+    reference = make(many_shards)
+    reference.set_epoch(1)
+    cat, sizes = reference.catalogue, shard_bytes(many_shards)
+    opening = set()  # per worker: its batches' shards of epoch 1 in order of first use, until they make a block
+    for worker in (0, 1):
+        order = []
+        for b in range(worker, len(reference), 2):
+            order += [s for s in cat.shard[reference.rows_at(reference.positions(b))].tolist() if s not in order]
+        reach = np.cumsum([sizes[cat.shard_names[s]] for s in order])
+        opening |= set(order[: int(np.searchsorted(reach, block)) + 1])
+    cache = tmp_path / "cache"
+    dataset = TorchStream(make("s3://curate-test/RUN", cache_dir=str(cache), storage_options=s3_options(env)))
+    loader = dataset.loader(num_workers=2)
+    assert [b["key"] for b in loader] == expected(0)
+    names = {cache_name(cat.shard_sha256[s], sizes[cat.shard_names[s]], cat.shard_url(s)): s for s in range(9)}
+    deadline = time.time() + 10
+    while {names[n] for n in _held_by_another_process(cache)} != opening and time.time() < deadline:
+        time.sleep(0.05)  # the last of those fetches may still be landing
+    assert {names[n] for n in _held_by_another_process(cache)} == opening and len(opening) < 9
+    dataset.set_epoch(1)
+    assert [b["key"] for b in loader] == expected(1)
+    dataset.set_epoch(3)  # not the epoch the workers fetched ahead for
+    assert [b["key"] for b in loader] == expected(3)
 
 
 def test_cli_stream_check_names_every_damaged_sample_and_exits_1(many_shards, tmp_path):
