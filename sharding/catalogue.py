@@ -299,9 +299,19 @@ def _shard_table(shards, where: str) -> list[tuple[str, int, str]]:
     if not isinstance(shards, list):
         raise CatalogueError(f"{where}: no shard list")
     try:
-        return sorted((str(s["name"]), int(s["bytes"]), str(s.get("sha256", ""))) for s in shards)
+        table = sorted((str(s["name"]), int(s["bytes"]), str(s.get("sha256", ""))) for s in shards)
     except (KeyError, TypeError, ValueError) as exc:
         raise CatalogueError(f"{where}: a shard entry without name or bytes ({exc})") from None
+    for name, _, _ in table:
+        _check_shard_name(name, where)
+    return table
+
+
+def _check_shard_name(name: str, where: str) -> None:
+    """A shard is a file directly in the run's ``shards/`` folder: a name that is a path (``/``, ``\\``, ``..``,
+    a NUL) would make a reader open something outside the run."""
+    if not name or name in (".", "..") or any(c in name for c in "/\\\0"):
+        raise CatalogueError(f"{where}: shard name {name!r} is not a file name in the run's shards/ folder")
 
 
 def _open_parquet(fs, path: str) -> pq.ParquetFile:
@@ -350,6 +360,7 @@ def _run_columns(pieces, table: list[tuple[str, int, str]], first: int):
         codes, names = _codes(piece["shard"])
         for name in names:
             if name not in ids_of:
+                _check_shard_name(name, "a manifest row")
                 ids_of[name] = first + len(table)
                 table.append((name, -1, ""))
         lookup = np.array([ids_of[name] for name in names], np.int32)

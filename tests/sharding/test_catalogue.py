@@ -144,3 +144,32 @@ def test_a_forked_worker_makes_its_own_s3_client_without_parsing_botocore_models
     os.waitpid(pid, 0)
     assert answer.get("size") == 5, answer
     assert answer["own_session"] and answer["files"] == []
+
+
+@pytest.mark.parametrize("where", ["index", "catalogue", "manifest row"])
+def test_a_shard_name_that_is_a_path_outside_the_run_is_refused(run, tmp_path, where):
+    """Shard names come from the run's own files, which may be anyone's: ``../../x.tar`` would have the stream
+    open (locally) or fetch (on a store) a file outside the run. Refused when the catalogue loads, naming it."""
+    copy = tmp_path / "RUN"
+    shutil.copytree(run, copy)
+    (tmp_path / "outside.tar").write_bytes(b"\0" * 1024)
+    escape = "../../outside.tar"
+    if where == "catalogue":
+        table = pq.read_table(copy / CATALOGUE)
+        meta = json.loads(table.schema.metadata[b"curate"])
+        meta["shards"][0]["name"] = escape
+        pq.write_table(table.replace_schema_metadata({**table.schema.metadata, b"curate": json.dumps(meta)}),
+                       copy / CATALOGUE)
+    else:
+        os.remove(copy / CATALOGUE)
+    if where == "index":
+        index = json.loads((copy / "index.json").read_text())
+        index["shards"][0]["name"] = escape
+        (copy / "index.json").write_text(json.dumps(index))
+    if where == "manifest row":
+        path = copy / "manifests" / sorted(os.listdir(copy / "manifests"))[0]
+        table = pq.read_table(path)
+        shard = pa.array([escape] * table.num_rows, table.schema.field("shard").type)
+        pq.write_table(table.set_column(table.schema.get_field_index("shard"), "shard", shard), path)
+    with pytest.raises(CatalogueError, match=r"shard name '\.\./\.\./outside\.tar' is not a file name"):
+        load_catalogue([str(copy)])
