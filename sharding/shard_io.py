@@ -318,8 +318,7 @@ class ShardReader:
         self._runs: dict[int, tuple] = {}
         self._local_fds: OrderedDict[int, int] = OrderedDict()
         self._held: OrderedDict[int, int] = OrderedDict()
-        self._pending: dict[int, Future] = {}
-        self._landed: dict[int, _Landed] = {}  # shard → its download's progress, while its fetch is pending
+        self._pending: dict[int, Future] = {}  # each with ``.landed``, its download's `_Landed`
         self._presign: dict[int, bool] = {}  # run → whether its shards are fetched by presigned GETs
         self._submitted: dict[int, int] = {}  # shard → releases seen when its fetch was submitted
         self._uncached: dict[int, int] = {}  # shard → releases seen when the cache had no room for it
@@ -364,9 +363,10 @@ class ShardReader:
         fs, path, local = self._where(shard)
         if local:
             return os.pread(self._local_fd(shard, path), size, offset)
-        if shard in self._pending and not self._pending[shard].done() and shard in self._landed:
+        pending = self._pending.get(shard)
+        if pending is not None and not pending.done():
             started = time.perf_counter()
-            data = self._landed[shard].read(offset, size)
+            data = pending.landed.read(offset, size)
             self._note_wait(started)
             if data is not None:
                 self._count("early_reads", 1)
@@ -392,7 +392,6 @@ class ShardReader:
         if shard in self._held:
             return self._held[shard]
         future = self._pending.pop(shard, None)
-        self._landed.pop(shard, None)
         if future is None:
             return None
         if not future.done():
@@ -427,10 +426,8 @@ class ShardReader:
             self._releases += 1
         for shard in [s for s, f in self._pending.items() if s not in target and (f.done() or f.cancel())]:
             _close_result(self._pending.pop(shard))
-            self._landed.pop(shard, None)
         for shard in [s for s, f in self._pending.items() if f.done() and f.exception() is None and f.result() is None]:
             self._pending.pop(shard)
-            self._landed.pop(shard, None)
             self._uncached[shard] = self._submitted.get(shard, self._releases)
         # a shard the cache had no room for is tried again once this process has released one
         self._uncached = {s: r for s, r in self._uncached.items() if s in target and r == self._releases}
@@ -440,8 +437,9 @@ class ShardReader:
                 break
             if shard in self._held or shard in self._pending or shard in self._uncached or shard in self._failed:
                 continue
-            self._landed[shard] = _Landed()
-            self._pending[shard] = self._threads().submit(self._fetch, shard, self._landed[shard])
+            landed = _Landed()
+            self._pending[shard] = self._threads().submit(self._fetch, shard, landed)
+            self._pending[shard].landed = landed
             self._submitted[shard] = self._releases
             in_flight += 1
 
@@ -532,7 +530,6 @@ class ShardReader:
         for future in list(self._pending.values()):
             _close_result(future, wait=True)
         self._pending.clear()
-        self._landed.clear()
         while self._local_fds:
             os.close(self._local_fds.popitem()[1])
 

@@ -513,7 +513,8 @@ class Stream:
                     if follow_on and len(upcoming) < window:
                         following = following if following is not None else self._first_shards(
                             self.epoch + 1, worker, num_workers, window)
-                        upcoming += [s for s in following if s not in set(upcoming)]
+                        current = set(upcoming)
+                        upcoming += [s for s in following if s not in current]
                     reader.want(upcoming)
                 samples = [s for s in (self._sample(int(row), int(pos)) for row, pos in zip(rows, positions,
                                                                                            strict=True))
