@@ -524,12 +524,17 @@ class ShardReader:
         """Shard descriptors open now (local ones, held cached copies, fetches in flight or done)."""
         return len(self._local_fds) + len(self._held) + len(self._pending)
 
+    def hold_only(self, shards: list[int]) -> None:
+        """Between epochs: hold (and fetch) just these shards. A download of any other shard still in flight,
+        which `want` cannot cancel (one whose samples were all read before it ended, say), is waited for and
+        its descriptor closed, so nothing else stays open until the next epoch."""
+        self.want(shards)
+        for shard in [s for s in self._pending if s not in shards]:
+            _close_result(self._pending.pop(shard), wait=True)
+
     def release(self) -> None:
         """Close every shard descriptor (the cache keeps the files)."""
-        self.want([])
-        for future in list(self._pending.values()):
-            _close_result(future, wait=True)
-        self._pending.clear()
+        self.hold_only([])
         while self._local_fds:
             os.close(self._local_fds.popitem()[1])
 

@@ -525,7 +525,7 @@ class Stream:
             ended = True
         finally:
             if ended and following:
-                reader.want(following)
+                reader.hold_only(following)
             else:
                 reader.release()
 
