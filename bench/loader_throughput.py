@@ -19,7 +19,8 @@ the loader's own cost from the crop's; on some machines the crop alone is a quar
 check's cost (checked ÷ unchecked ≥ 0.95); Stream from S3 ÷ its own local rate (≥ 0.9), in one process and with 2
 DataLoader workers; bytes read ÷ bytes needed per epoch (≤ 1.05); TorchStream ÷ plain webdataset, 2 workers each,
 locally (≥ 1.0); catalogue requests per run (constant: ≤ 4); over ``--handle-shards`` (64) shards: open shard
-handles ≤ ``max_open`` and the cache never above ``cache_bytes``. Also printed: requests per sample, webdataset's
+handles ≤ ``max_open`` and the cache never above ``cache_bytes``. Also printed: requests per sample, the store's
+CPU per epoch (on the loaders' cores), webdataset's
 figures, the first epoch's S3 ÷ local rates, how long 2 workers take to their first batch (first and later
 epochs) locally and on S3 and the S3 ÷ local rate after it (an epoch here is about a second long, so the start
 weighs as it never does at 10 M samples), the reading process's CPU per MB of whole-shard downloads (the Stream's
@@ -78,6 +79,13 @@ def cpu_seconds() -> float:
     finished children (persistent DataLoader workers, their curl), the store's process excepted."""
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime + _live_descendants_seconds()
+
+
+def process_seconds(pid: int) -> float:
+    """CPU time (user + system) of one live process."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _live_descendants_seconds() -> float:
@@ -452,12 +460,13 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
         for name, measure in measures.items():
             if store is not None:
                 store.reset()
-            cpu = cpu_seconds()
+            cpu, store_cpu = cpu_seconds(), process_seconds(store.pid) if store is not None else 0.0
             n, seconds = measure()
             rates[name].append(n / seconds)
             cpu_rates[name].append(n / (cpu_seconds() - cpu))
             if store is not None and name.startswith("s3"):
-                traffic[name].append({**store.stats(), "samples": n})
+                traffic[name].append({**store.stats(), "samples": n,
+                                      "store_cpu": process_seconds(store.pid) - store_cpu})
 
     def rate(name):
         return statistics.median(rates[name])
@@ -513,7 +522,8 @@ def report_s3(run_dir: str, args, store, rates, traffic, ratio, memory: str) -> 
     Stream([f"s3://{BUCKET}/RUN"], decode=False, storage_options=store.storage_options())
     catalogue_requests = store.stats()["requests"]
     print(f"\nS3 (moto on loopback, +{args.delay * 1000:.0f} ms per response), medians of {args.rounds} rounds:")
-    print("  loader                          samples/s  ÷ own local   bytes read ÷ needed   requests/sample")
+    print("  loader                          samples/s  ÷ own local   bytes read ÷ needed   requests/sample   "
+          "store CPU s/epoch")
     rows = (("Stream, one process", "stream"), ("plain webdataset, one process", "wds"),
             ("TorchStream, 2 workers", "torch2"), ("plain webdataset, 2 workers", "wds2"))
     read = {}
@@ -521,8 +531,10 @@ def report_s3(run_dir: str, args, store, rates, traffic, ratio, memory: str) -> 
         name = f"s3 {key}"
         read[key] = statistics.median(t["bytes"] for t in traffic[name]) / needed
         per_sample = statistics.median(t["requests"] / t["samples"] for t in traffic[name])
+        store_cpu = statistics.median(t["store_cpu"] for t in traffic[name])
         print(f"  {label:<31} {statistics.median(rates[name]):9.1f} {ratio(name, key):12.2f} {read[key]:21.3f} "
-              f"{per_sample:17.3f}")
+              f"{per_sample:17.3f} {store_cpu:19.3f}")
+    print("  (store CPU: moto's process, on the same cores as the loaders, where a cloud store's is not theirs)")
     print(f"  Stream from S3 ÷ local, one process: {ratio('s3 stream', 'stream'):.2f} "
           f"{verdict(ratio('s3 stream', 'stream'), 0.9)}")
     print(f"  TorchStream from S3 ÷ local, 2 persistent workers, an epoch after the first (the cache emptied): "

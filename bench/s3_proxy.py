@@ -10,7 +10,15 @@ read and zero the counters (never delayed or counted).
 It used to be moto behind a separate proxy process that relayed each response. The relay cost 1.1–1.4 ms of CPU
 per MB (0.05–0.06 s of an epoch of 44 MB, 40 % of the store's CPU) on the cores the benchmarked loaders decode on,
 where a real store's CPU is not the client's. A middleware in moto's process delays and counts the same responses
-without copying them again: the store now takes 0.06–0.08 s of CPU per such epoch, against 0.12–0.15 s before.
+without copying them again: the store took 0.06–0.08 s of CPU per such epoch, against 0.12–0.15 s before, and
+0.04–0.05 s now that it serves S3 alone (below; `bench/loader_throughput.py` prints it).
+
+The application is moto's S3 backend alone (``create_backend_app("s3")``), not ``moto.server``'s dispatcher of
+every AWS service. For each request that dispatcher compares the host (here 127.0.0.1) with the names of moto's
+service packages, which it finds by listing moto's package directory and testing each of its ~180 entries with
+``isdir`` (``moto/backends.py``, ``list_of_moto_modules``; twice per request): 40 % of moto's CPU per GET. A
+store has no such cost. With S3 alone moto takes 1.5 ms of CPU per 1-byte GET and 2.0 ms per whole 2.8 MB shard,
+against 2.6–3.0 and 2.9–3.5 through the dispatcher (a GET of each of 16 shards, 5 times).
 
     with loopback_s3(delay=0.020) as store:      # store.direct: no delay, not counted; store.endpoint: delayed
         ...; store.reset(); ...; print(store.stats())   # {"requests": …, "bytes": …, "by_method": {…}}
@@ -45,11 +53,14 @@ class _Counters:
         with self.lock:
             self.requests, self.bytes, self.by_method = 0, 0, {}
 
-    def add(self, method: str, body_bytes: int) -> None:
+    def request(self, method: str) -> None:
         with self.lock:
             self.requests += 1
-            self.bytes += body_bytes
             self.by_method[method] = self.by_method.get(method, 0) + 1
+
+    def sent(self, body_bytes: int) -> None:
+        with self.lock:
+            self.bytes += body_bytes
 
     def snapshot(self) -> dict:
         with self.lock:
@@ -57,20 +68,20 @@ class _Counters:
 
 
 class _Counted:
-    """A response body, passed through piece by piece, counted when the server closes it."""
+    """A response body, passed through piece by piece, each piece counted before the server sends it (so a
+    client that has read a whole response finds all of it in the counters)."""
 
-    def __init__(self, body, method: str, counters: _Counters) -> None:
-        self.body, self.method, self.counters, self.sent = body, method, counters, 0
+    def __init__(self, body, counters: _Counters) -> None:
+        self.body, self.counters = body, counters
 
     def __iter__(self):
         for piece in self.body:
-            self.sent += len(piece)
+            self.counters.sent(len(piece))
             yield piece
 
     def close(self) -> None:
         if hasattr(self.body, "close"):
             self.body.close()
-        self.counters.add(self.method, self.sent)
 
 
 class Delayed:
@@ -89,10 +100,11 @@ class Delayed:
             held["response"] = (status, headers, exc_info)
             return early.append  # WSGI's legacy write(): kept and sent first
 
+        self.counters.request(environ["REQUEST_METHOD"])
         body = self.app(environ, hold)
         time.sleep(self.delay)  # the store's time to first byte
         start_response(*held["response"])
-        return _Counted([*early, *body] if early else body, environ["REQUEST_METHOD"], self.counters)
+        return _Counted([*early, *body] if early else body, self.counters)
 
     def _control(self, environ, start_response):
         if environ["PATH_INFO"].endswith("reset"):
@@ -135,9 +147,9 @@ def _server(port: int, app):
 
 def serve(direct_port: int, port: int, delay: float) -> None:
     """moto's S3 on ``direct_port`` as it is, and on ``port`` delayed and counted: one store, two doors."""
-    from moto.server import DomainDispatcherApplication, create_backend_app
+    from moto.server import create_backend_app
 
-    app = DomainDispatcherApplication(create_backend_app)
+    app = create_backend_app("s3")  # S3 alone: see the module docstring
     servers = [_server(direct_port, app), _server(port, Delayed(app, delay, _Counters()))]
     for server in servers[1:]:
         threading.Thread(target=server.serve_forever, daemon=True).start()
