@@ -13,9 +13,10 @@ next epoch each time, its cache emptied before each, so every epoch fetches ever
 the cache holds a small part (but the shards its workers fetched for that epoch's start while the last one ended,
 and still hold). The Streams' ``max_open`` is two shuffle blocks, as at scale a small part of the corpus.
 
-Printed, each with its target and PASS/FAIL: local Stream ÷ decode floor (≥ 0.9), and the same target like for
-like: the Stream with the crop ÷ the floor with the crop, and the Stream without the crop ÷ the floor (which split
-the loader's own cost from the crop's; on some machines the crop alone is a quarter of the floor); the crc32
+Printed, each with its target and PASS/FAIL: local Stream ÷ decode floor (≥ 0.9), like for like: the Stream with
+the crop ÷ the floor with the crop, and the Stream without the crop ÷ the floor (which split the loader's own cost
+from the crop's; on some machines the crop alone is a quarter of the floor; the Stream with the crop ÷ the floor
+without it is printed too, with no verdict); the crc32
 check's cost (checked ÷ unchecked ≥ 0.95); Stream from S3 ÷ its own local rate (≥ 0.9), in one process and with 2
 DataLoader workers; bytes read ÷ bytes needed per epoch (≤ 1.05); TorchStream ÷ plain webdataset, 2 workers each,
 locally (≥ 1.0); catalogue requests per run (constant: ≤ 4); over ``--handle-shards`` (64) shards: open shard
@@ -477,8 +478,8 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
     print(f"\nlocal, one process, medians of {args.rounds} interleaved rounds (samples/s):")
     print(f"  decode-only floor (JPEG + EXR)      {rate('floor'):7.1f}")
     print(f"  plain webdataset + decode + crop    {rate('wds'):7.1f}   ({ratio('wds', 'floor'):.2f} of floor)")
-    print(f"  Stream (crc32 checked) + crop       {rate('stream'):7.1f}   ({ratio('stream', 'floor'):.2f} of floor) "
-          f"{verdict(ratio('stream', 'floor'), 0.9)}")
+    print(f"  Stream (crc32 checked) + crop       {rate('stream'):7.1f}   ({ratio('stream', 'floor'):.2f} of floor, "
+          "which does not crop: the two like-for-like ratios below carry the ≥ 0.9 target)")
     crop_cost = 1 - ratio("crop floor", "floor")
     print(f"  decode + the same crop, in memory   {rate('crop floor'):7.1f}   (the crop costs {crop_cost:.0%} of the "
           f"floor); Stream + crop ÷ it {ratio('stream', 'crop floor'):.2f} "
@@ -523,7 +524,7 @@ def report_s3(run_dir: str, args, store, rates, traffic, ratio, memory: str) -> 
     catalogue_requests = store.stats()["requests"]
     print(f"\nS3 (moto on loopback, +{args.delay * 1000:.0f} ms per response), medians of {args.rounds} rounds:")
     print("  loader                          samples/s  ÷ own local   bytes read ÷ needed   requests/sample   "
-          "store CPU s/epoch")
+          "store CPU s/epoch (ms/request)")
     rows = (("Stream, one process", "stream"), ("plain webdataset, one process", "wds"),
             ("TorchStream, 2 workers", "torch2"), ("plain webdataset, 2 workers", "wds2"))
     read = {}
@@ -532,8 +533,9 @@ def report_s3(run_dir: str, args, store, rates, traffic, ratio, memory: str) -> 
         read[key] = statistics.median(t["bytes"] for t in traffic[name]) / needed
         per_sample = statistics.median(t["requests"] / t["samples"] for t in traffic[name])
         store_cpu = statistics.median(t["store_cpu"] for t in traffic[name])
+        per_request = statistics.median(t["store_cpu"] * 1000 / max(t["requests"], 1) for t in traffic[name])
         print(f"  {label:<31} {statistics.median(rates[name]):9.1f} {ratio(name, key):12.2f} {read[key]:21.3f} "
-              f"{per_sample:17.3f} {store_cpu:19.3f}")
+              f"{per_sample:17.3f} {store_cpu:19.3f} ({per_request:.1f})")
     print("  (store CPU: moto's process, on the same cores as the loaders, where a cloud store's is not theirs)")
     print(f"  Stream from S3 ÷ local, one process: {ratio('s3 stream', 'stream'):.2f} "
           f"{verdict(ratio('s3 stream', 'stream'), 0.9)}")
