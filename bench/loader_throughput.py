@@ -20,14 +20,18 @@ without it is printed too, with no verdict); the crc32
 check's cost (checked ÷ unchecked ≥ 0.95); Stream from S3 ÷ its own local rate (≥ 0.9), in one process and with 2
 DataLoader workers; bytes read ÷ bytes needed per epoch (≤ 1.05); TorchStream ÷ plain webdataset, 2 workers each,
 locally (≥ 1.0); catalogue requests per run (constant: ≤ 4); over ``--handle-shards`` (64) shards: open shard
-handles ≤ ``max_open`` and the cache never above ``cache_bytes``. Also printed: requests per sample, the store's
-CPU per epoch (on the loaders' cores), webdataset's
+handles ≤ ``max_open`` and the cache never above ``cache_bytes``. Also printed: the TorchStream with a fresh
+shared-memory block per batch (``reuse_memory=False``, as torch's ``default_collate``) beside the one that reuses
+them, requests per sample, the store's CPU per epoch (on the loaders' cores), webdataset's
 figures, the first epoch's S3 ÷ local rates, how long 2 workers take to their first batch (first and later
 epochs) locally and on S3 and the S3 ÷ local rate after it (an epoch here is about a second long, so the start
 weighs as it never does at 10 M samples), the reading process's CPU per MB of whole-shard downloads (the Stream's
 presigned GETs; s3fs with and without botocore's CRC32 of the body), peak RSS per DataLoader worker, and the
 order's locality (neighbouring samples from one scene, scenes per batch) for several ``block_bytes`` (in
 shards' worth) against the full shuffle.
+
+glibc malloc's thresholds are fixed for the whole run (`steady_heap`), so that no loader's cost depends on
+what ran before it in the process.
 
 Mosaic Streaming and LitData are not run: ``pip install mosaicml-streaming`` would downgrade the shared
 environment's numpy (2.4 → 2.1), and LitData pulls torchvision, which this project does not install.
@@ -114,6 +118,29 @@ def _live_descendants_seconds() -> float:
 def single_threaded() -> None:
     cv2.setNumThreads(1)
     OpenEXR.set_global_thread_count(1)
+
+
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's malloc.h
+
+
+def steady_heap() -> str:
+    """Fix glibc malloc's thresholds for this process and the workers it forks (large blocks from the heap, which
+    is never trimmed below 512 MiB), so that no loader's cost per sample depends on what ran before it in this
+    process. By default glibc moves its mmap threshold as blocks are freed and gives the top of the heap back
+    to the kernel once more than twice that is free; whether a sample's 1–2 MB arrays then come back as fresh
+    pages (a fault and a zeroed page per 4 KiB) depends on the heap's history. Measured on a 2-core VM: the
+    decode + crop floor ran at 124–143 samples/s in ``--store local`` runs and at 255–294 in ``--store s3`` runs;
+    run alone after the plain floor, at 131–139 with 910 page faults per sample, and at 226–266 with 0–2 once
+    the thresholds are fixed. Returns what was done, for the report."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None)
+        done = libc.mallopt(M_MMAP_THRESHOLD, 32 << 20) and libc.mallopt(M_TRIM_THRESHOLD, 512 << 20)
+    except (OSError, AttributeError):  # not glibc
+        done = 0
+    return ("glibc malloc: mmap threshold 32 MiB, trim threshold 512 MiB (see steady_heap)" if done
+            else "malloc left as it is (no glibc mallopt)")
 
 
 # --------------------------------------------------------------------------------------------------- corpus
@@ -327,7 +354,8 @@ def private_mb() -> float:
         return float("nan")
 
 
-def torch_stream_workers(runs: list[str], memory: str | None = None, workers: int = 2, **options):
+def torch_stream_workers(runs: list[str], memory: str | None = None, workers: int = 2, reuse_memory: bool = True,
+                         **options):
     """As `webdataset_workers`, through `TorchStream.loader` (persistent workers, as `train.data` makes them),
     each epoch the next one (epoch 0, 1, …). A remote run's cache is emptied before every epoch: at 10 M samples
     the cache holds a small part of the corpus, so every epoch fetches every shard again (but the shards its
@@ -343,7 +371,8 @@ def torch_stream_workers(runs: list[str], memory: str | None = None, workers: in
         if cache:
             empty_cache(cache)
 
-    return _persistent(dataset.loader(workers), "key", f"TorchStream {where}", next_epoch)
+    name = f"TorchStream {where}" + ("" if reuse_memory else " fresh")
+    return _persistent(dataset.loader(workers, reuse_memory=reuse_memory), "key", name, next_epoch)
 
 
 def empty_cache(directory: str) -> None:
@@ -395,6 +424,7 @@ def main() -> None:
                         "next run (default: a temporary folder, removed).")
     args = parser.parse_args()
     single_threaded()
+    heap = steady_heap()
     work = tempfile.mkdtemp(prefix="curate-loader-bench-")
     corpora = args.corpus or work
     try:
@@ -405,6 +435,7 @@ def main() -> None:
         print(f"corpus: {read_index(run_dir)['num_samples']} samples 640x480 in {read_index(run_dir)['num_shards']} "
               f"shards; handle check: {read_index(small)['num_shards']} shards (built in "
               f"{time.perf_counter() - started:.0f} s)")
+        print(heap)
         if args.store == "local":
             report(run_dir, small, args, work, None)
         else:
@@ -428,6 +459,7 @@ def loaders(run_dir: str, work: str, store, memory: str, order: dict) -> dict:
         "unchecked": lambda: stream_one([run_dir], verify=False, **order),
         "wds2": webdataset_workers(local_urls),
         "torch2": torch_stream_workers([run_dir], **order),
+        "torch2 fresh": torch_stream_workers([run_dir], reuse_memory=False, **order),
     }
     if store is not None:
         remote, presigned = upload(store, run_dir, BUCKET)
@@ -496,6 +528,9 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
     print(f"  plain webdataset                    {rate('wds2'):7.1f}")
     print(f"  TorchStream                         {rate('torch2'):7.1f}   ÷ webdataset {ratio('torch2', 'wds2'):.2f} "
           f"{verdict(ratio('torch2', 'wds2'), 1.0)}")
+    print(f"  TorchStream, a fresh shared block   {rate('torch2 fresh'):7.1f}   ÷ webdataset "
+          f"{ratio('torch2 fresh', 'wds2'):.2f}; reused blocks ÷ fresh {ratio('torch2', 'torch2 fresh'):.2f} "
+          "(reuse_memory=False: every batch in new shared memory, as torch's default_collate puts it)")
     if store is not None:
         report_s3(run_dir, args, store, rates, traffic, ratio, memory)
     print("\nthe same ratios per CPU-second (this process, its workers and their curl; not the store's): on a busy "
