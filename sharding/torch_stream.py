@@ -23,15 +23,16 @@ In a worker the collate writes the whole batch straight into one block of shared
 ``default_collate`` makes one per tensor), so handing it to the main process passes one segment and copies
 nothing more.
 
-**A `StreamLoader`'s workers reuse those blocks** (``reuse_memory=True``, the default). A fresh block costs the
-kernel a page fault, a zeroed page and its release for every 4 KiB: 9–10 ms of system time for a batch of
-8 × 512×384 (11 MB) on a 2-core VM, a fifth of a worker's CPU time, against 0.8 ms to write the same bytes into
-a block used before. A block goes back to its worker only once the main process holds nothing of the batch it
-carried: no tensor, view or array of it is left (a weak reference to the storage, not to the batch dict, says
-so), or the DataLoader dropped the batch unread when an epoch was left early. Per worker at most
+**A `StreamLoader`'s persistent workers reuse those blocks** (``reuse_memory=True``, the default). A fresh
+block costs the kernel a page fault, a zeroed page and its release for every 4 KiB: 9–10 ms of system time for a
+batch of 8 × 512×384 (11 MB) on a 2-core VM, a fifth of a worker's CPU time, against 0.8 ms to write the same
+bytes into a block used before. A block goes back to its worker only once the main process holds nothing of the
+batch it carried: no tensor, view or array of it is left (a weak reference to the storage, not to the batch
+dict, says so), or the DataLoader dropped the batch unread when an epoch was left early. Per worker at most
 ``prefetch_factor + 3`` blocks are kept; when all are in use a batch gets a fresh block, as without reuse. A
 batch sent on to a third process (a logging queue, say) must be copied first (``.clone()``): the main process
-cannot see that process's hold. ``reuse_memory=False`` gives each batch a fresh block.
+cannot see that process's hold. ``reuse_memory=False``, or workers that are not persistent, give each batch a
+fresh block.
 """
 
 from __future__ import annotations
@@ -103,7 +104,7 @@ class _WorkerBlocks:
     `_Releases` once nothing there holds the batch."""
 
     def __init__(self, busy: torch.Tensor, worker: int) -> None:
-        self.row, self.worker = busy[worker], worker
+        self.row = busy[worker]
         self.blocks: list[torch.UntypedStorage] = []
         self.taken = -1  # the block the last batch got (-1: a fresh one, not kept)
 
@@ -243,8 +244,9 @@ class StreamLoader(DataLoader):
     def __init__(self, dataset: TorchStream, reuse_memory: bool = True, **kwargs) -> None:
         super().__init__(dataset, **kwargs)
         dataset.follow_on = True
+        # workers forked again each epoch (not persistent) would start new blocks under the old ones' entries
         self._releases = _Releases(self.num_workers, self.prefetch_factor + 3) if (
-            reuse_memory and self.num_workers) else None
+            reuse_memory and self.num_workers and self.persistent_workers) else None
 
     def __iter__(self):
         self.dataset._publish()

@@ -121,6 +121,29 @@ def test_reuse_memory_false_gives_every_batch_a_fresh_block(run):
     assert len(set(blocks)) == len(blocks) == BATCHES
 
 
+def test_workers_forked_again_each_epoch_never_reuse(run):
+    """Without persistent workers each epoch's new workers would start their blocks under the entries of the
+    last epoch's, which the main process may still hold: such a loader gives every batch a fresh block."""
+    from sharding.torch_stream import StreamLoader
+
+    dataset = TorchStream(stream(run))
+    loader = StreamLoader(dataset, batch_size=None, num_workers=2, prefetch_factor=PREFETCH)
+    assert not loader.persistent_workers
+    held, blocks = [], []
+    for epoch in (0, 1):
+        dataset.set_epoch(epoch)
+        for batch in loader:
+            blocks.append(block_of(batch))
+            if batch["batch_index"] % 3 == 0:
+                held.append((epoch, batch))
+            del batch
+    assert len(set(blocks)) == len(blocks) == 2 * BATCHES
+    expected = {epoch: reference(run, epoch) for epoch in (0, 1)}
+    for epoch, batch in held:
+        rgb, depth, _ = expected[epoch][batch["batch_index"]]
+        assert same(batch["rgb"], rgb) and same(batch["depth"], depth)
+
+
 def test_batches_held_into_the_next_epoch_keep_their_blocks(run):
     dataset = TorchStream(stream(run))
     loader = dataset.loader(num_workers=2, prefetch_factor=PREFETCH)
