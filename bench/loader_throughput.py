@@ -124,11 +124,12 @@ M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's malloc.h
 
 
 def steady_heap() -> str:
-    """Fix glibc malloc's thresholds for this process and the workers it forks (large blocks from the heap, which
-    is never trimmed below 512 MiB), so that no loader's cost per sample depends on what ran before it in this
-    process. By default glibc moves its mmap threshold as blocks are freed and gives the top of the heap back
-    to the kernel once more than twice that is free; whether a sample's 1–2 MB arrays then come back as fresh
-    pages (a fault and a zeroed page per 4 KiB) depends on the heap's history. Measured on a 2-core VM: the
+    """Fix glibc malloc's thresholds for this process and the workers it forks (blocks up to 32 MiB from the heap,
+    whose top goes back to the kernel only when more than 512 MiB of it is free), so that no loader's cost per
+    sample depends on what ran before it in this process. By default glibc moves its mmap threshold as blocks
+    are freed and gives the top of the heap back to the kernel once more than twice that is free; whether a
+    sample's 1–2 MB arrays then come back as fresh pages (a fault and a zeroed page per 4 KiB) depends on the
+    heap's history. Measured on a 2-core VM: the
     decode + crop floor ran at 124–143 samples/s in ``--store local`` runs and at 255–294 in ``--store s3`` runs;
     run alone after the plain floor, at 131–139 with 910 page faults per sample, and at 226–266 with 0–2 once
     the thresholds are fixed. Returns what was done, for the report."""

@@ -11,7 +11,8 @@ It used to be moto behind a separate proxy process that relayed each response. T
 per MB (0.05–0.06 s of an epoch of 44 MB, 40 % of the store's CPU) on the cores the benchmarked loaders decode on,
 where a real store's CPU is not the client's. A middleware in moto's process delays and counts the same responses
 without copying them again: the store took 0.06–0.08 s of CPU per such epoch, against 0.12–0.15 s before, and
-0.04–0.05 s now that it serves S3 alone (below; `bench/loader_throughput.py` prints it).
+0.04–0.06 s (a 2-worker epoch of 14 GETs) now that it serves S3 alone (below; `bench/loader_throughput.py`
+prints it).
 
 The application is moto's S3 backend alone (``create_backend_app("s3")``), not ``moto.server``'s dispatcher of
 every AWS service. For each request that dispatcher compares the host (here 127.0.0.1) with the names of moto's
