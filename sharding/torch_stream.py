@@ -148,9 +148,9 @@ class _Releases:
         where = batch.pop("_block", None)
         self.sweep()
         if where is not None:
-            storages = {t.untyped_storage().data_ptr(): t.untyped_storage() for t in batch.values()
-                        if isinstance(t, torch.Tensor)}
-            self.out.append(([StorageWeakRef(s) for s in storages.values()], *where))
+            storages = [t.untyped_storage() for t in batch.values() if isinstance(t, torch.Tensor)]
+            distinct = {s.data_ptr(): s for s in storages}.values()  # a batch's tensors share one block
+            self.out.append(([StorageWeakRef(s) for s in distinct], *where))
 
     def sweep(self) -> None:
         kept = []
