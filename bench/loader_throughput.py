@@ -13,22 +13,23 @@ next epoch each time, its cache emptied before each, so every epoch fetches ever
 the cache holds a small part (but the shards its workers fetched for that epoch's start while the last one ended,
 and still hold). The Streams' ``max_open`` is two shuffle blocks, as at scale a small part of the corpus.
 
-Printed, each with its target and PASS/FAIL: local Stream ÷ decode floor (≥ 0.9), like for like: the Stream with
-the crop ÷ the floor with the crop, and the Stream without the crop ÷ the floor (which split the loader's own cost
-from the crop's; on some machines the crop alone is a quarter of the floor; the Stream with the crop ÷ the floor
-without it is printed too, with no verdict); the crc32
-check's cost (checked ÷ unchecked ≥ 0.95); Stream from S3 ÷ its own local rate (≥ 0.9), in one process and with 2
-DataLoader workers; bytes read ÷ bytes needed per epoch (≤ 1.05); TorchStream ÷ plain webdataset, 2 workers each,
-locally (≥ 1.0); catalogue requests per run (constant: ≤ 4); over ``--handle-shards`` (64) shards: open shard
-handles ≤ ``max_open`` and the cache never above ``cache_bytes``. Also printed: the TorchStream with a fresh
-shared-memory block per batch (``reuse_memory=False``, as torch's ``default_collate``) beside the one that reuses
-them, requests per sample, the store's CPU per epoch (on the loaders' cores), webdataset's
-figures, the first epoch's S3 ÷ local rates, how long 2 workers take to their first batch (first and later
-epochs) locally and on S3 and the S3 ÷ local rate after it (an epoch here is about a second long, so the start
-weighs as it never does at 10 M samples), the reading process's CPU per MB of whole-shard downloads (the Stream's
-presigned GETs; s3fs with and without botocore's CRC32 of the body), peak RSS per DataLoader worker, and the
-order's locality (neighbouring samples from one scene, scenes per batch) for several ``block_bytes`` (in
-shards' worth) against the full shuffle.
+Printed, each with its target and PASS/FAIL: local Stream ÷ decode floor (≥ 0.9), like for like: the Stream with the
+crop ÷ the floor with the crop, and the Stream without the crop ÷ the floor (which split the loader's own cost from
+the crop's; on some machines the crop alone is a quarter of the floor; the Stream with the crop ÷ the floor without
+it is printed too, with no verdict); the crc32 check's cost (checked ÷ unchecked ≥ 0.95). Those three ratios are
+measured with the two loaders taking turns of 32 samples through an epoch each (`paired_ratio`), so that both meet
+the machine as it is in the same tenth of a second; their whole-epoch ratios are printed beside them. Stream from S3
+÷ its own local rate (≥ 0.9), in one process and with 2 DataLoader workers; bytes read ÷ bytes needed per epoch (≤
+1.05); TorchStream ÷ plain webdataset, 2 workers each, locally (≥ 1.0); catalogue requests per run (constant: ≤ 4);
+over ``--handle-shards`` (64) shards: open shard handles ≤ ``max_open`` and the cache never above ``cache_bytes``.
+Also printed: the TorchStream with a fresh shared-memory block per batch (``reuse_memory=False``, as torch's
+``default_collate``) beside the one that reuses them, requests per sample, the store's CPU per epoch (on the
+loaders' cores), webdataset's figures, the first epoch's S3 ÷ local rates, how long 2 workers take to their first
+batch (first and later epochs) locally and on S3 and the S3 ÷ local rate after it (an epoch here is about a second
+long, so the start weighs as it never does at 10 M samples), the reading process's CPU per MB of whole-shard
+downloads (the Stream's presigned GETs; s3fs with and without botocore's CRC32 of the body), peak RSS per DataLoader
+worker, and the order's locality (neighbouring samples from one scene, scenes per batch) for several ``block_bytes``
+(in shards' worth) against the full shuffle.
 
 glibc malloc's thresholds are fixed for the whole run (`steady_heap`), so that no loader's cost depends on
 what ran before it in the process.
@@ -43,6 +44,7 @@ environment's numpy (2.4 → 2.1), and LitData pulls torchvision, which this pro
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import os
@@ -52,7 +54,7 @@ import statistics
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -67,6 +69,7 @@ from curate.config import resolve  # noqa: E402
 from curate.export import export  # noqa: E402
 from curate.run import run  # noqa: E402
 from sharding.augment import Augment, crop_resize  # noqa: E402
+from sharding.format import sample_crc32  # noqa: E402
 from sharding.index import read_index  # noqa: E402
 from sharding.shard_io import ShardCache, presigned_get, shard_options  # noqa: E402
 from sharding.stream import Stream  # noqa: E402
@@ -220,24 +223,30 @@ def decode_and_crop(item: dict, position: int) -> dict:
     return {"rgb": rgb, "depth": depth, "intrinsics": k}
 
 
-def decode_floor(run_dir: str) -> tuple[int, float]:
-    urls = [f"{run_dir}/shards/{n}" for n in shard_names(run_dir)]
-    blobs = [(i["rgb.jpg"], i["depth.exr"]) for i in wds.WebDataset(urls, shardshuffle=False, empty_check=False)]
-    started = time.perf_counter()
-    for jpg, exr in blobs:
-        decode_rgb(jpg)
-        decode_depth_exr(exr)
-    return len(blobs), time.perf_counter() - started
-
-
-def decode_crop_floor(run_dir: str) -> tuple[int, float]:
-    """The decode floor plus the loaders' crop (the least work that gives their output)."""
+def floor_samples(run_dir: str, crop: bool = False) -> Iterator[tuple | dict]:
+    """The decode floor, one sample at a time: every sample's JPEG and EXR decoded from bytes already in memory
+    (read here, before the first sample), with the loaders' crop if ``crop`` (the least work that gives their
+    output). Each sample's arrays are handed out together, as a loader's are, so the consumer holds one sample
+    while the next decodes. A floor that dropped each image before decoding its depth, and each sample before the
+    next, reuses one sample's memory while it is still in cache, which no loader can: on a 2-core VM it ran 2.6 %
+    faster (median of 9 rounds of `paired_ratio`, 0.5–7.5 %)."""
     urls = [f"{run_dir}/shards/{n}" for n in shard_names(run_dir)]
     items = list(wds.WebDataset(urls, shardshuffle=False, empty_check=False))
+
+    def decoded() -> Iterator[tuple | dict]:
+        for position, item in enumerate(items):
+            if crop:
+                yield decode_and_crop(item, position)
+            else:
+                yield decode_rgb(item["rgb.jpg"]), decode_depth_exr(item["depth.exr"])
+
+    return decoded()
+
+
+def timed(samples: Iterator) -> tuple[int, float]:
     started = time.perf_counter()
-    for position, item in enumerate(items):
-        decode_and_crop(item, position)
-    return len(items), time.perf_counter() - started
+    n = sum(1 for _ in samples)
+    return n, time.perf_counter() - started
 
 
 def webdataset_one(urls: list[str]) -> tuple[int, float]:
@@ -301,8 +310,8 @@ STALLS: list[dict] = []  # per Stream epoch: how often and how long the decode l
 
 
 def crc32_seconds(run_dir: str) -> float:
-    """CPU seconds of zlib.crc32 over every sample's bytes, in memory (the least of 5 passes)."""
-    import zlib
+    """CPU seconds of the stream's check (`sample_crc32`) over every sample's bytes, in memory (the least of 5
+    passes)."""
 
     catalogue = Stream([run_dir], decode=False).catalogue
     blobs = []
@@ -315,21 +324,51 @@ def crc32_seconds(run_dir: str) -> float:
     for _ in range(5):
         started = time.process_time()
         for blob in blobs:
-            zlib.crc32(blob)
+            sample_crc32(blob)
         passes.append(time.process_time() - started)
     return min(passes)
 
 
+def stream_samples(runs: list[str], augment: Augment | None = AUGMENT, **options) -> Iterator[dict]:
+    """One epoch of a Stream, its catalogue read here (once per job: not timed); a remote run's waits for fetches
+    are noted in STALLS at its end."""
+    stream = Stream(runs, augment=augment, seed=0, **options)
+
+    def epoch() -> Iterator[dict]:
+        yield from stream
+        stats = stream.io_stats()
+        if "fetches" in stats:  # a remote run
+            STALLS.append({"waits": stats.get("waits", 0), "wait_ms": stats.get("wait_ms", 0)})
+        stream.close()
+
+    return epoch()
+
+
 def stream_one(runs: list[str], augment: Augment | None = AUGMENT, **options) -> tuple[int, float]:
-    stream = Stream(runs, augment=augment, seed=0, **options)  # the catalogue is read once per job: not timed
-    started = time.perf_counter()
-    n = sum(1 for _ in stream)
-    elapsed = time.perf_counter() - started
-    stats = stream.io_stats()
-    if "fetches" in stats:  # a remote run
-        STALLS.append({"waits": stats.get("waits", 0), "wait_ms": stats.get("wait_ms", 0)})
-    stream.close()
-    return n, elapsed
+    return timed(stream_samples(runs, augment, **options))
+
+
+PAIR_CHUNK = 32  # samples a paired loader streams before the other's turn
+
+
+def paired_ratio(first: Iterator, second: Iterator, chunk: int = PAIR_CHUNK,
+                 clock: Callable[[], float] = time.perf_counter) -> float:
+    """Rate of ``second`` ÷ rate of ``first`` over an epoch of each, taken in turns of ``chunk`` samples (which
+    of the two goes first alternates), so both run on the machine as it is in the same tenth of a second. On this
+    2-core VM consecutive one-second epochs of one loader differ by up to a third, more than the gaps measured;
+    loaders that only read local files and decode keep no work going between their turns."""
+    iterators, seconds, counts = (first, second), [0.0, 0.0], [0, 0]
+    turn, progressed = 0, True
+    while progressed:
+        progressed = False
+        for i in (turn % 2, 1 - turn % 2):
+            started = clock()
+            n = sum(1 for _ in itertools.islice(iterators[i], chunk))
+            seconds[i] += clock() - started
+            counts[i] += n
+            progressed |= n > 0
+        turn += 1
+    return (counts[1] / seconds[1]) / (counts[0] / seconds[0])
 
 
 class _Measured:
@@ -457,8 +496,8 @@ def loaders(run_dir: str, work: str, store, memory: str, order: dict) -> dict:
     ``block_bytes`` and ``max_open``."""
     local_urls = [f"{run_dir}/shards/{n}" for n in shard_names(run_dir)]
     measures = {
-        "floor": lambda: decode_floor(run_dir),
-        "crop floor": lambda: decode_crop_floor(run_dir),
+        "floor": lambda: timed(floor_samples(run_dir)),
+        "crop floor": lambda: timed(floor_samples(run_dir, crop=True)),
         "wds": lambda: webdataset_one(local_urls),
         "stream": lambda: stream_one([run_dir], **order),
         "stream decode": lambda: stream_one([run_dir], augment=None, **order),
@@ -492,6 +531,12 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
           "scale, the window holds a small part of the corpus, where the default 32 would hold all of this one "
           "and workers that prefetch into the next epoch would never fetch a shard again)")
     measures = loaders(run_dir, work, store, memory, order)
+    pairs = {  # (the baseline's samples, the measured loader's), made anew each round
+        "no crop": (lambda: floor_samples(run_dir), lambda: stream_samples([run_dir], augment=None, **order)),
+        "crop": (lambda: floor_samples(run_dir, crop=True), lambda: stream_samples([run_dir], **order)),
+        "check": (lambda: stream_samples([run_dir], verify=False, **order), lambda: stream_samples([run_dir], **order)),
+    }
+    in_turns = {name: [] for name in pairs}
     rates = {name: [] for name in measures}
     cpu_rates = {name: [] for name in measures}
     traffic = {name: [] for name in measures}
@@ -506,6 +551,8 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
             if store is not None and name.startswith("s3"):
                 traffic[name].append({**store.stats(), "samples": n,
                                       "store_cpu": process_seconds(store.pid) - store_cpu})
+        for name, (baseline, measured) in pairs.items():
+            in_turns[name].append(paired_ratio(baseline(), measured()))
 
     def rate(name):
         return statistics.median(rates[name])
@@ -519,16 +566,20 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
     print(f"  Stream (crc32 checked) + crop       {rate('stream'):7.1f}   ({ratio('stream', 'floor'):.2f} of floor, "
           "which does not crop: the two like-for-like ratios below carry the ≥ 0.9 target)")
     crop_cost = 1 - ratio("crop floor", "floor")
+    turns = {name: statistics.median(values) for name, values in in_turns.items()}
     print(f"  decode + the same crop, in memory   {rate('crop floor'):7.1f}   (the crop costs {crop_cost:.0%} of the "
-          f"floor); Stream + crop ÷ it {ratio('stream', 'crop floor'):.2f} "
-          f"{verdict(ratio('stream', 'crop floor'), 0.9)}, webdataset ÷ it {ratio('wds', 'crop floor'):.2f}")
-    print(f"  Stream without the crop             {rate('stream decode'):7.1f}   "
-          f"({ratio('stream decode', 'floor'):.2f} of the decode floor: the loader's own cost) "
-          f"{verdict(ratio('stream decode', 'floor'), 0.9)}")
-    print(f"  Stream, crc32 not checked           {rate('unchecked'):7.1f}   checked ÷ unchecked "
-          f"{ratio('stream', 'unchecked'):.3f} {verdict(ratio('stream', 'unchecked'), 0.95)}")
+          f"floor); Stream + crop ÷ it {turns['crop']:.2f} {verdict(turns['crop'], 0.9)} (whole epochs: "
+          f"{ratio('stream', 'crop floor'):.2f}), webdataset ÷ it {ratio('wds', 'crop floor'):.2f}")
+    print(f"  Stream without the crop             {rate('stream decode'):7.1f}   {turns['no crop']:.2f} of the decode "
+          f"floor (the loader's own cost) {verdict(turns['no crop'], 0.9)} (whole epochs: "
+          f"{ratio('stream decode', 'floor'):.2f})")
+    print(f"  Stream, crc32 not checked           {rate('unchecked'):7.1f}   checked ÷ unchecked {turns['check']:.3f} "
+          f"{verdict(turns['check'], 0.95)} (whole epochs: {ratio('stream', 'unchecked'):.3f})")
+    print(f"  (the three verdicts' ratios: the two loaders in turns of {PAIR_CHUNK} samples through one epoch each "
+          f"(`paired_ratio`), median of {args.rounds} rounds; "
+          + ", ".join(f"{name} {min(v):.2f}–{max(v):.2f}" for name, v in in_turns.items()) + ")")
     share = crc32_seconds(run_dir) * statistics.median(cpu_rates["stream"]) / len(Stream([run_dir]).catalogue)
-    print(f"  the check alone: zlib.crc32 of an epoch's sample bytes takes {share:.1%} of the Stream's CPU time per "
+    print(f"  the check alone: the crc32 of an epoch's sample bytes takes {share:.1%} of the Stream's CPU time per "
           f"epoch, i.e. checked ÷ unchecked = {1 - share:.3f} {verdict(1 - share, 0.95)}")
     print(f"local, 2 DataLoader workers, batches of {BATCH} (samples/s):")
     print(f"  plain webdataset                    {rate('wds2'):7.1f}")
@@ -541,7 +592,9 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
         report_s3(run_dir, args, store, rates, traffic, ratio, memory)
     print("\nthe same ratios per CPU-second (this process, its workers and their curl; not the store's): on a busy "
           "machine a loader with more threads gets more of the cores, which wall-clock ratios then reward")
-    cpu_pairs = [("Stream ÷ decode floor", "stream", "floor"), ("crc32 checked ÷ unchecked", "stream", "unchecked"),
+    cpu_pairs = [("Stream without the crop ÷ decode floor", "stream decode", "floor"),
+                 ("Stream + crop ÷ crop floor", "stream", "crop floor"),
+                 ("crc32 checked ÷ unchecked", "stream", "unchecked"),
                  ("TorchStream ÷ webdataset, 2 workers", "torch2", "wds2")]
     if store is not None:
         cpu_pairs += [("Stream S3 ÷ local", "s3 stream", "stream"), ("TorchStream S3 ÷ local", "s3 torch2", "torch2"),

@@ -13,14 +13,13 @@ differs, the samples whose ``crc32`` differs are named (in ``quick`` mode too).
 from __future__ import annotations
 
 import hashlib
-import zlib
 from collections import defaultdict
 
 from curate.codecs import decode_rgb
 from curate.sample import KEY_PATTERN, SampleError
 from curate.store import Store
 from manifests.read import ManifestError, listed_manifests, read_manifests
-from sharding.format import THUMB_EXTENSION, ShardFormatError, decode_sample, iter_shard_members
+from sharding.format import THUMB_EXTENSION, ShardFormatError, decode_sample, iter_shard_members, sample_crc32
 
 
 class _Hashing:
@@ -91,7 +90,7 @@ def _crc_problems(store: Store, rel: str, rows: list[dict]) -> list[str]:
                 data = f.read(row["size"])
                 if len(data) != row["size"]:
                     problems.append(f"{rel}: {row['key']}: cut short (the shard ends inside this sample)")
-                elif zlib.crc32(data) != row["crc32"]:
+                elif sample_crc32(data) != row["crc32"]:
                     problems.append(f"{rel}: {row['key']}: bytes differ from the manifest's crc32 (damaged)")
     except OSError as exc:
         problems.append(f"{rel}: unreadable ({exc})")

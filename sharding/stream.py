@@ -51,7 +51,6 @@ import math
 import os
 import tempfile
 import warnings
-import zlib
 from collections import OrderedDict, deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, fields
@@ -59,7 +58,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from sharding.catalogue import NO_CRC, Catalogue, CatalogueError, load_catalogue
-from sharding.format import ShardFormatError, decode_sample, parse_members, split_member_name
+from sharding.format import ShardFormatError, decode_sample, parse_members, sample_crc32, split_member_name
 from sharding.shard_io import ShardReader
 
 GROUPINGS = ("run", "source", "focal")
@@ -590,7 +589,7 @@ class Stream:
             if not self.decode:
                 self._check_extent(row, shard)
                 return info
-            sample, meta = self._read(row, shard)
+            sample, meta = self._read(row, shard, info["key"])
             out = {**info, "rgb": sample.rgb, "depth": sample.depth, "intrinsics": sample.intrinsics,
                    "cam_to_world": sample.cam_to_world, "gravity": sample.gravity, "label_type": sample.label_type,
                    "metric": sample.metric, "domain": sample.domain, "meta": meta}
@@ -624,15 +623,15 @@ class Stream:
             raise ShardFormatError(f"{cat.shard_url(shard)}: truncated: {cat.key_of(row)} needs bytes up to {end}, "
                                    f"the shard has {stored}")
 
-    def _read(self, row: int, shard: int):
+    def _read(self, row: int, shard: int, key: str):
         cat = self.catalogue
-        url, key, size = cat.shard_url(shard), cat.key_of(row), int(cat.size[row])
+        url, size = cat.shard_url(shard), int(cat.size[row])
         data = self._reader().read(shard, int(cat.offset[row]), size)
         if len(data) != size:
             raise ShardFormatError(f"{url}: truncated: {key} needs {size} bytes at {cat.offset[row]}, "
                                    f"got {len(data)}")
         expected = int(cat.crc32[row])
-        if self.options.verify and expected != NO_CRC and zlib.crc32(data) != expected:
+        if self.options.verify and expected != NO_CRC and sample_crc32(data) != expected:
             self._reader().forget(shard)
             raise ShardFormatError(f"{url}: {key}: crc32 mismatch: its bytes changed since the run wrote them")
         members = {}
@@ -640,7 +639,7 @@ class Stream:
             member_key, ext = split_member_name(name)
             if member_key != key:
                 raise ShardFormatError(f"{url}: member {name} at the offset of {key}")
-            members[ext] = bytes(payload)
+            members[ext] = payload  # a view of ``data``: decode_sample copies only what it must
         return decode_sample(members, shard=os.path.basename(url), key=key)
 
     def close(self) -> None:

@@ -13,11 +13,10 @@ from __future__ import annotations
 import hashlib
 import os
 import tarfile
-import zlib
 from collections import Counter
 from dataclasses import dataclass, field
 
-from sharding.format import split_member_name
+from sharding.format import sample_crc32, split_member_name
 from sharding.index import focal_bin
 
 
@@ -67,8 +66,8 @@ class ShardWriter:
         bytes).
 
         The offset and size let a reader fetch one sample without reading the shard from the start; the CRC-32
-        (``zlib.crc32`` of exactly the bytes ``[offset, offset + size)``: the sample's tar headers, payloads and
-        padding) lets it check what it fetched."""
+        (`sample_crc32`: zlib's CRC-32 of exactly the bytes ``[offset, offset + size)``, the sample's tar headers,
+        payloads and padding) lets it check what it fetched."""
         blob = self._sample_blocks(members)
         if self._record is not None and self._record.count and self._record.bytes + len(blob) > self.max_bytes:
             self._publish()
@@ -84,7 +83,7 @@ class ShardWriter:
         key = split_member_name(members[0][0])[0]
         record.first_key = record.first_key or key
         record.last_key = key
-        return record.name, start, len(blob), zlib.crc32(blob)
+        return record.name, start, len(blob), sample_crc32(blob)
 
     @staticmethod
     def _sample_blocks(members: list[tuple[str, bytes]]) -> bytes:

@@ -1,12 +1,20 @@
 import hashlib
 import io
 import tarfile
+import zlib
 
 import numpy as np
 import pytest
 
 from adapters import synthetic
-from sharding.format import ShardFormatError, decode_sample, encode_sample, iter_shard, split_member_name
+from sharding.format import (
+    ShardFormatError,
+    decode_sample,
+    encode_sample,
+    iter_shard,
+    sample_crc32,
+    split_member_name,
+)
 from sharding.writer import ShardWriter
 
 OPTIONS = {**synthetic.OPTIONS, "resolutions": ["64x48"], "frames_per_scene": 3}
@@ -32,6 +40,23 @@ def test_encode_decode_round_trip_float32_png_is_exact():
     assert (back.key, back.label_type, back.metric, back.scene, back.domain) == (
         s.key, s.label_type, s.metric, s.scene, s.domain)
     assert meta["width"] == 64 and meta["height"] == 48 and meta["lineage"] == s.lineage
+
+
+def test_decode_sample_takes_views_of_a_buffer_as_it_takes_bytes():
+    s = some_samples(1)[0]
+    fields = as_fields(encode_sample(s))
+    views = {ext: memoryview(b"pad" + data + b"pad")[3:-3] for ext, data in fields.items()}
+    (from_bytes, meta), (from_views, meta_of_views) = decode_sample(fields), decode_sample(views)
+    assert np.array_equal(from_views.rgb, from_bytes.rgb) and meta_of_views == meta
+    assert np.array_equal(from_views.depth, from_bytes.depth, equal_nan=True)
+
+
+def test_sample_crc32_is_zlibs_crc32():
+    # the CRC-32 of zlib (ISO-HDLC) has the check value 0xCBF43926 for b"123456789" (the CRC catalogue's "check")
+    assert sample_crc32(b"123456789") == 0xCBF43926
+    data = np.random.default_rng(0).bytes(300_001)
+    for piece in (b"", data, memoryview(data)[7:200_003]):
+        assert sample_crc32(piece) == zlib.crc32(piece)
 
 
 def test_member_names_split_into_key_and_extension():
@@ -73,8 +98,6 @@ def test_writer_splits_by_byte_target_and_is_deterministic(tmp_path):
 
 
 def test_writer_returns_each_samples_span_and_its_crc32(tmp_path):
-    import zlib
-
     writer = ShardWriter(str(tmp_path), "synthetic", 0, max_bytes=10**9)
     spans = [writer.write(encode_sample(s), source=s.source, hfov_deg=50.0) for s in some_samples(3)]
     (record,) = writer.close()
