@@ -312,7 +312,6 @@ STALLS: list[dict] = []  # per Stream epoch: how often and how long the decode l
 def crc32_seconds(run_dir: str) -> float:
     """CPU seconds of the stream's check (`sample_crc32`) over every sample's bytes, in memory (the least of 5
     passes)."""
-
     catalogue = Stream([run_dir], decode=False).catalogue
     blobs = []
     for shard in range(catalogue.num_shards):
@@ -520,8 +519,21 @@ def loaders(run_dir: str, work: str, store, memory: str, order: dict) -> dict:
     return measures
 
 
+def round_order(names: list[str], number: int) -> list[str]:
+    """The loaders of round ``number`` in the order they run: each S3 loader (``s3 NAME``) beside its local one
+    ``NAME``, since the machine's speed drifts within seconds, and which of the two goes first alternates."""
+    order = []
+    for name in names:
+        if not name.startswith("s3 "):
+            partner = f"s3 {name}"
+            pair = [name, partner] if partner in names else [name]
+            order += pair if number % 2 == 0 else pair[::-1]
+    return order
+
+
 def report(run_dir: str, small: str, args, work: str, store) -> None:
-    """Every loader once per round, interleaved; each ratio is the median over rounds of that round's ratio."""
+    """Every loader once per round, interleaved (`round_order`); each ratio is the median over rounds of that
+    round's ratio."""
     memory = os.path.join(work, "memory")
     os.makedirs(memory)
     block_bytes = int(args.block_shards * Stream([run_dir], decode=False).catalogue.shard_bytes.mean())
@@ -540,8 +552,9 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
     rates = {name: [] for name in measures}
     cpu_rates = {name: [] for name in measures}
     traffic = {name: [] for name in measures}
-    for _ in range(args.rounds):
-        for name, measure in measures.items():
+    for number in range(args.rounds):
+        for name in round_order(list(measures), number):
+            measure = measures[name]
             if store is not None:
                 store.reset()
             cpu, store_cpu = cpu_seconds(), process_seconds(store.pid) if store is not None else 0.0

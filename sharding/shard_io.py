@@ -327,6 +327,10 @@ class ShardReader:
         self._sizes: dict[int, int] = {}
         self._pool: ThreadPoolExecutor | None = None
         self._cache: ShardCache | None = None
+        # what `want` last did nothing more to: (its shards, `_changes` then). A fetch ending, or a shard leaving
+        # `_pending` elsewhere, adds to ``_changes``, so the next call with the same shards looks again.
+        self._settled: tuple[list[int], int] | None = None
+        self._changes = 0
 
     # ------------------------------------------------------------------------------------------ locations
 
@@ -346,7 +350,7 @@ class ShardReader:
         return fs, f"{root}/shards/{self.catalogue.shard_names[shard]}", local
 
     def is_local(self, shard: int) -> bool:
-        return self._where(shard)[2]
+        return self._run(int(self.catalogue.shard_run[shard]))[2]
 
     def size(self, shard: int) -> int:
         """The shard's size as stored now (raises FileNotFoundError for a missing shard)."""
@@ -360,9 +364,8 @@ class ShardReader:
 
     def read(self, shard: int, offset: int, size: int) -> bytes:
         """The bytes ``[offset, offset + size)`` of a shard (fewer at its end, if it is truncated)."""
-        fs, path, local = self._where(shard)
-        if local:
-            return os.pread(self._local_fd(shard, path), size, offset)
+        if self.is_local(shard):
+            return os.pread(self._local_fd(shard), size, offset)
         pending = self._pending.get(shard)
         if pending is not None and not pending.done():
             started = time.perf_counter()
@@ -375,16 +378,17 @@ class ShardReader:
         if fd is not None:
             return os.pread(fd, size, offset)
         self._count("range_requests", 1)
+        fs, path, _ = self._where(shard)
         data = fs.cat_file(path, start=offset, end=offset + size)
         self._count("range_bytes", len(data))
         return data
 
-    def _local_fd(self, shard: int, path: str) -> int:
+    def _local_fd(self, shard: int) -> int:
         fd = self._local_fds.pop(shard, None)
         if fd is None:
             while len(self._local_fds) >= self.max_open:
                 os.close(self._local_fds.popitem(last=False)[1])
-            fd = os.open(path, os.O_RDONLY)
+            fd = os.open(self._where(shard)[1], os.O_RDONLY)
         self._local_fds[shard] = fd  # most recently used last
         return fd
 
@@ -394,6 +398,7 @@ class ShardReader:
         future = self._pending.pop(shard, None)
         if future is None:
             return None
+        self._changes += 1
         if not future.done():
             started = time.perf_counter()
             concurrent.futures.wait([future])
@@ -418,8 +423,13 @@ class ShardReader:
 
     def want(self, shards: list[int]) -> None:
         """The shards this process will read next, in order of first use: hold the first ``max_open`` (fetching
-        those not yet cached, ``prefetch`` at a time), release the others. Local shards need nothing."""
+        those not yet cached, ``prefetch`` at a time), release the others. Local shards need nothing. Called
+        with the same shards as the last time and nothing changed since, it returns at once (a stream in one
+        process calls it for every sample)."""
         shards = [s for s in shards if not self.is_local(s)][: self.max_open]
+        if self._settled == (shards, self._changes):
+            return
+        changes = self._changes  # a fetch ending from here on is seen by the next call
         target = set(shards)
         for shard in [s for s in self._held if s not in target]:
             os.close(self._held.pop(shard))
@@ -440,8 +450,13 @@ class ShardReader:
             landed = _Landed()
             self._pending[shard] = self._threads().submit(self._fetch, shard, landed)
             self._pending[shard].landed = landed
+            self._pending[shard].add_done_callback(self._fetch_ended)
             self._submitted[shard] = self._releases
             in_flight += 1
+        self._settled = (shards, changes)
+
+    def _fetch_ended(self, _: Future) -> None:
+        self._changes += 1  # (a prefetch thread) ``want`` looks again: room to fetch more, or a result to take
 
     def _threads(self) -> ThreadPoolExecutor:
         if self._pool is None:
@@ -531,6 +546,7 @@ class ShardReader:
         self.want(shards)
         for shard in [s for s in self._pending if s not in shards]:
             _close_result(self._pending.pop(shard), wait=True)
+            self._changes += 1
 
     def release(self) -> None:
         """Close every shard descriptor (the cache keeps the files)."""

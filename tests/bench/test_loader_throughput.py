@@ -1,5 +1,6 @@
-"""The loader benchmark's paired measurement (`bench/loader_throughput.py`, `paired_ratio`): two loaders in turns of
-``chunk`` samples, which of them goes first alternating, and the ratio of their rates over the whole epoch."""
+"""The loader benchmark's order of measurement (`bench/loader_throughput.py`): `paired_ratio`, two loaders in turns
+of ``chunk`` samples, which of them goes first alternating, and the ratio of their rates over the whole epoch; and
+`round_order`, each S3 loader beside its local one."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import itertools
 
 import pytest
 
-from bench.loader_throughput import paired_ratio
+from bench.loader_throughput import paired_ratio, round_order
 
 
 def test_paired_ratio_alternates_turns_and_divides_the_rates():
@@ -36,3 +37,12 @@ def test_paired_ratio_reads_both_to_their_end_whatever_their_lengths():
             yield None
 
     assert paired_ratio(samples(3), samples(200), chunk=8, clock=lambda: clock[0]) == pytest.approx(1.0)
+
+
+def test_each_s3_loader_runs_beside_its_local_one_and_the_pair_alternates():
+    names = ["floor", "wds", "stream", "stream decode", "torch2", "s3 stream", "s3 wds", "s3 torch2"]
+    assert round_order(names, 0) == ["floor", "wds", "s3 wds", "stream", "s3 stream", "stream decode", "torch2",
+                                     "s3 torch2"]
+    assert round_order(names, 1) == ["floor", "s3 wds", "wds", "s3 stream", "stream", "stream decode", "s3 torch2",
+                                     "torch2"]
+    assert round_order(["floor", "stream"], 3) == ["floor", "stream"]  # a local-only run

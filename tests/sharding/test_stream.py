@@ -10,7 +10,7 @@ from manifests.read import read_manifests
 from sharding.augment import Augment
 from sharding.catalogue import NO_CRC
 from sharding.format import ShardFormatError
-from sharding.shard_io import ShardCache
+from sharding.shard_io import ShardCache, ShardReader
 from sharding.stream import Schedule, Stream, StreamError, StreamOptions
 from tests.conftest import huge_png_header, run_cli, small_run
 
@@ -450,6 +450,30 @@ def test_a_run_on_s3_streams_like_the_local_one_fetching_each_shard_once(s3, man
     assert {os.path.basename(e["shard"]) for e in gone.errors} == {os.path.basename(victim)}
     # the signed GET's 404 fell back to s3fs (which named it missing); the other shards kept their signed GETs
     assert gone.io_stats()["presigned_failures"] == 1 and gone._reader()._presign == {0: True}
+
+
+def test_the_same_shards_wanted_again_fetch_the_next_once_a_fetch_has_ended(s3, many_shards, tmp_path):
+    """A stream in one process names its next shards before every sample, mostly the same list; `want` returns
+    at once unless something changed since, and a fetch that ended is such a change: room for the next one."""
+    env, fs = s3
+    fs.put(many_shards + "/", "curate-test/RUN/", recursive=True)
+    catalogue = Stream(["s3://curate-test/RUN"], storage_options=s3_options(env)).catalogue
+    reader = ShardReader(catalogue, max_open=3, prefetch=1, cache_dir=str(tmp_path / "cache"), cache_bytes=1 << 20,
+                         storage_options=s3_options(env))
+    try:
+        reader.want([0, 1, 2])
+        assert list(reader._pending) == [0]  # one fetch at a time
+        reader._pending[0].result(timeout=60)
+        reader.want([0, 1, 2])
+        assert list(reader._pending) == [0, 1]
+        reader._pending[1].result(timeout=60)
+        reader.want([0, 1, 2])
+        reader._pending[2].result(timeout=60)
+        stored = [fs.cat_file(f"curate-test/RUN/shards/{catalogue.shard_names[s]}", start=0, end=512) for s in range(3)]
+        assert [reader.read(s, 0, 512) for s in range(3)] == stored  # from the fetched copies
+        assert reader.stats["fetches"] == 3 and reader.stats.get("range_requests", 0) == 0
+    finally:
+        reader.close()
 
 
 def test_s3_options_that_change_a_get_are_fetched_by_s3fs_with_them(s3, many_shards, tmp_path):
