@@ -460,7 +460,7 @@ def main() -> None:
     parser.add_argument("--copies", type=int, default=12, help="Copies of each under new keys.")
     parser.add_argument("--shards", type=int, default=16)
     parser.add_argument("--handle-shards", type=int, default=64, help="Shards of the handle and cache check.")
-    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--block-shards", type=int, default=4, help="The Stream's shuffle block, in shards' worth of "
                         "bytes of this corpus.")
     parser.add_argument("--delay", type=float, default=0.020, help="Seconds the proxy adds before each response.")
@@ -644,10 +644,16 @@ def report_s3(run_dir: str, args, store, rates, traffic, ratio, memory: str) -> 
         print(f"  {label:<31} {statistics.median(rates[name]):9.1f} {ratio(name, key):12.2f} {read[key]:21.3f} "
               f"{per_sample:17.3f} {store_cpu:19.3f} ({per_request:.1f})")
     print("  (store CPU: moto's process, on the same cores as the loaders, where a cloud store's is not theirs)")
+
+    def spread(a: str, b: str) -> str:
+        per_round = [x / y for x, y in zip(rates[a], rates[b], strict=True)]
+        return f"(rounds {min(per_round):.2f}–{max(per_round):.2f})"
+
     print(f"  Stream from S3 ÷ local, one process: {ratio('s3 stream', 'stream'):.2f} "
-          f"{verdict(ratio('s3 stream', 'stream'), 0.9)}")
+          f"{verdict(ratio('s3 stream', 'stream'), 0.9)} {spread('s3 stream', 'stream')}")
     print(f"  TorchStream from S3 ÷ local, 2 persistent workers, an epoch after the first (the cache emptied): "
-          f"{ratio('s3 torch2', 'torch2'):.2f} {verdict(ratio('s3 torch2', 'torch2'), 0.9)}")
+          f"{ratio('s3 torch2', 'torch2'):.2f} {verdict(ratio('s3 torch2', 'torch2'), 0.9)} "
+          f"{spread('s3 torch2', 'torch2')}")
     print(f"  the first epoch (workers forked, each making its S3 client; one run, not a median): TorchStream "
           f"{COLD['TorchStream S3'] / COLD['TorchStream local']:.2f}, webdataset "
           f"{COLD['webdataset S3'] / COLD['webdataset local']:.2f}")
