@@ -250,10 +250,11 @@ def timed(samples: Iterator) -> tuple[int, float]:
 
 
 def webdataset_one(urls: list[str]) -> tuple[int, float]:
-    started = time.perf_counter()
-    n = sum(1 for position, item in enumerate(wds.WebDataset(urls, shardshuffle=False, empty_check=False))
-            if decode_and_crop(item, position) is not None)
-    return n, time.perf_counter() - started
+    def decoded() -> Iterator[dict]:  # opening and reading the shards is timed too: webdataset does it lazily
+        for position, item in enumerate(wds.WebDataset(urls, shardshuffle=False, empty_check=False)):
+            yield decode_and_crop(item, position)
+
+    return timed(decoded())
 
 
 def _wds_sample(item: dict) -> dict:
