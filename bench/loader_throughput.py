@@ -14,22 +14,24 @@ the cache holds a small part (but the shards its workers fetched for that epoch'
 and still hold). The Streams' ``max_open`` is two shuffle blocks, as at scale a small part of the corpus.
 
 Printed, each with its target and PASS/FAIL: local Stream ÷ decode floor (≥ 0.9), like for like: the Stream with the
-crop ÷ the floor with the crop, and the Stream without the crop ÷ the floor (which split the loader's own cost from
-the crop's; on some machines the crop alone is a quarter of the floor; the Stream with the crop ÷ the floor without
-it is printed too, with no verdict); the crc32 check's cost (checked ÷ unchecked ≥ 0.95). Those three ratios are
-measured with the two loaders taking turns of 32 samples through an epoch each (`paired_ratio`), so that both meet
-the machine as it is in the same tenth of a second; their whole-epoch ratios are printed beside them. Stream from S3
-÷ its own local rate (≥ 0.9), in one process and with 2 DataLoader workers; bytes read ÷ bytes needed per epoch (≤
-1.05); TorchStream ÷ plain webdataset, 2 workers each, locally (≥ 1.0); catalogue requests per run (constant: ≤ 4);
-over ``--handle-shards`` (64) shards: open shard handles ≤ ``max_open`` and the cache never above ``cache_bytes``.
-Also printed: the TorchStream with a fresh shared-memory block per batch (``reuse_memory=False``, as torch's
-``default_collate``) beside the one that reuses them, requests per sample, the store's CPU per epoch (on the
-loaders' cores), webdataset's figures, the first epoch's S3 ÷ local rates, how long 2 workers take to their first
-batch (first and later epochs) locally and on S3 and the S3 ÷ local rate after it (an epoch here is about a second
-long, so the start weighs as it never does at 10 M samples), the reading process's CPU per MB of whole-shard
-downloads (the Stream's presigned GETs; s3fs with and without botocore's CRC32 of the body), peak RSS per DataLoader
-worker, and the order's locality (neighbouring samples from one scene, scenes per batch) for several ``block_bytes``
-(in shards' worth) against the full shuffle.
+crop ÷ the floor with the crop, and the Stream without the crop ÷ the floor (which split the loader's own cost from the
+crop's; on some machines the crop alone is a quarter of the floor; the Stream with the crop ÷ the floor without it is
+printed too, with no verdict); the crc32 check's cost (checked ÷ unchecked ≥ 0.95). Those three ratios are measured with
+the two loaders taking turns of 32 samples through an epoch each (`paired_ratio`), so that both meet the machine as it
+is in the same tenth of a second; their whole-epoch ratios are printed beside them. Stream from S3 ÷ its own local rate
+(≥ 0.9), in one process and with 2 DataLoader workers: each round runs each of the two S3 Streams ``--s3-pairs`` (5)
+times beside its local one, and the ratio is the median of those pairs' ratios (35 at 7 rounds; on a 2-core VM one
+pair's ratio moves by ±15–20 %, so that a median of 7 put a true 0.93 below 0.9 about a time in four; webdataset's S3
+pair runs once a round); bytes read ÷ bytes needed per epoch (≤ 1.05); TorchStream ÷ plain webdataset, 2 workers each,
+locally (≥ 1.0); catalogue requests per run (constant: ≤ 4); over ``--handle-shards`` (64) shards: open shard handles ≤
+``max_open`` and the cache never above ``cache_bytes``. Also printed: the TorchStream with a fresh shared-memory block
+per batch (``reuse_memory=False``, as torch's ``default_collate``) beside the one that reuses them, requests per sample,
+the store's CPU per epoch (on the loaders' cores), webdataset's figures, the first epoch's S3 ÷ local rates, how long 2
+workers take to their first batch (first and later epochs) locally and on S3 and the S3 ÷ local rate after it (an epoch
+here is about a second long, so the start weighs as it never does at 10 M samples), the reading process's CPU per MB of
+whole-shard downloads (the Stream's presigned GETs; s3fs with and without botocore's CRC32 of the body), peak RSS per
+DataLoader worker, and the order's locality (neighbouring samples from one scene, scenes per batch) for several
+``block_bytes`` (in shards' worth) against the full shuffle.
 
 glibc malloc's thresholds are fixed for the whole run (`steady_heap`), so that no loader's cost depends on
 what ran before it in the process.
@@ -76,6 +78,7 @@ from sharding.stream import Stream  # noqa: E402
 
 AUGMENT = Augment(512, 384, fov_scale=(0.8, 1.0), aspect_jitter=(1.0, 1.0), colour=0, blur_prob=0, jpeg_prob=0)
 BATCH = 8
+TARGET_PAIRS = ("stream", "torch2")  # the local loaders whose S3 ÷ local ratio carries a target
 BUCKET = "bench"
 
 
@@ -462,6 +465,9 @@ def main() -> None:
     parser.add_argument("--shards", type=int, default=16)
     parser.add_argument("--handle-shards", type=int, default=64, help="Shards of the handle and cache check.")
     parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--s3-pairs", type=int, default=5, help="Each round, how many times the Stream's S3 "
+                        "loaders run beside their local ones (their S3 ÷ local ratio, a target, is the median over "
+                        "all these pairs; webdataset's pair runs once a round).")
     parser.add_argument("--block-shards", type=int, default=4, help="The Stream's shuffle block, in shards' worth of "
                         "bytes of this corpus.")
     parser.add_argument("--delay", type=float, default=0.020, help="Seconds the proxy adds before each response.")
@@ -520,21 +526,27 @@ def loaders(run_dir: str, work: str, store, memory: str, order: dict) -> dict:
     return measures
 
 
-def round_order(names: list[str], number: int) -> list[str]:
+def round_order(names: list[str], number: int, pairs: dict[str, int] | None = None) -> list[str]:
     """The loaders of round ``number`` in the order they run: each S3 loader (``s3 NAME``) beside its local one
-    ``NAME``, since the machine's speed drifts within seconds, and which of the two goes first alternates."""
+    ``NAME``, since the machine's speed drifts within seconds, ``pairs[NAME]`` times in a row (once if not named);
+    which of the two goes first alternates from pair to pair and from round to round."""
     order = []
     for name in names:
-        if not name.startswith("s3 "):
-            partner = f"s3 {name}"
-            pair = [name, partner] if partner in names else [name]
-            order += pair if number % 2 == 0 else pair[::-1]
+        if name.startswith("s3 "):
+            continue
+        partner = f"s3 {name}"
+        if partner not in names:
+            order.append(name)
+            continue
+        for turn in range((pairs or {}).get(name, 1)):
+            order += [name, partner] if (number + turn) % 2 == 0 else [partner, name]
     return order
 
 
 def report(run_dir: str, small: str, args, work: str, store) -> None:
-    """Every loader once per round, interleaved (`round_order`); each ratio is the median over rounds of that
-    round's ratio."""
+    """Every loader once per round, interleaved (`round_order`), but the Stream's S3 loaders (`TARGET_PAIRS`)
+    ``--s3-pairs`` times beside their local ones; a loader's rate in a round is the median of its measures there.
+    Each ratio is the median over rounds of that round's ratio, but S3 ÷ local, the median over all its pairs."""
     memory = os.path.join(work, "memory")
     os.makedirs(memory)
     block_bytes = int(args.block_shards * Stream([run_dir], decode=False).catalogue.shard_bytes.mean())
@@ -550,21 +562,29 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
         "check": (lambda: stream_samples([run_dir], verify=False, **order), lambda: stream_samples([run_dir], **order)),
     }
     in_turns = {name: [] for name in pairs}
-    rates = {name: [] for name in measures}
+    rates = {name: [] for name in measures}  # per round: the median of its measures
     cpu_rates = {name: [] for name in measures}
+    beside = {name: [] for name in measures if name.startswith("s3 ")}  # s3 X ÷ X, a ratio per pair
     traffic = {name: [] for name in measures}
     for number in range(args.rounds):
-        for name in round_order(list(measures), number):
+        this_round = {name: ([], []) for name in measures}
+        for name in round_order(list(measures), number, dict.fromkeys(TARGET_PAIRS, args.s3_pairs)):
             measure = measures[name]
             if store is not None:
                 store.reset()
             cpu, store_cpu = cpu_seconds(), process_seconds(store.pid) if store is not None else 0.0
             n, seconds = measure()
-            rates[name].append(n / seconds)
-            cpu_rates[name].append(n / (cpu_seconds() - cpu))
+            this_round[name][0].append(n / seconds)
+            this_round[name][1].append(n / (cpu_seconds() - cpu))
             if store is not None and name.startswith("s3"):
                 traffic[name].append({**store.stats(), "samples": n,
                                       "store_cpu": process_seconds(store.pid) - store_cpu})
+        for name, (wall, cpu) in this_round.items():
+            rates[name].append(statistics.median(wall))
+            cpu_rates[name].append(statistics.median(cpu))
+        for name in beside:
+            remote, local = this_round[name][0], this_round[name[3:]][0]
+            beside[name] += [x / y for x, y in zip(remote, local, strict=True)]
         for name, (baseline, measured) in pairs.items():
             in_turns[name].append(paired_ratio(baseline(), measured()))
 
@@ -603,7 +623,7 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
           f"{ratio('torch2 fresh', 'wds2'):.2f}; reused blocks ÷ fresh {ratio('torch2', 'torch2 fresh'):.2f} "
           "(reuse_memory=False: every batch in new shared memory, as torch's default_collate puts it)")
     if store is not None:
-        report_s3(run_dir, args, store, rates, traffic, ratio, memory)
+        report_s3(run_dir, args, store, rates, beside, traffic, memory)
     print("\nthe same ratios per CPU-second (this process, its workers and their curl; not the store's): on a busy "
           "machine a loader with more threads gets more of the cores, which wall-clock ratios then reward")
     cpu_pairs = [("Stream without the crop ÷ decode floor", "stream decode", "floor"),
@@ -625,12 +645,14 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
         print(f"  {name:<16} {same:27.3f} {per_batch:23.2f} {live:25.2f}")
 
 
-def report_s3(run_dir: str, args, store, rates, traffic, ratio, memory: str) -> None:
+def report_s3(run_dir: str, args, store, rates, beside, traffic, memory: str) -> None:
     needed = int(Stream([run_dir], decode=False).catalogue.size.sum())
     store.reset()
     Stream([f"s3://{BUCKET}/RUN"], decode=False, storage_options=store.storage_options())
     catalogue_requests = store.stats()["requests"]
-    print(f"\nS3 (moto on loopback, +{args.delay * 1000:.0f} ms per response), medians of {args.rounds} rounds:")
+    print(f"\nS3 (moto on loopback, +{args.delay * 1000:.0f} ms per response), {args.rounds} rounds; ÷ own local: "
+          f"the median over pairs, each S3 epoch beside a local one ({args.s3_pairs} pairs a round for the Stream, "
+          f"{len(beside['s3 stream'])} in all; 1 for webdataset):")
     print("  loader                          samples/s  ÷ own local   bytes read ÷ needed   requests/sample   "
           "store CPU s/epoch (ms/request)")
     rows = (("Stream, one process", "stream"), ("plain webdataset, one process", "wds"),
@@ -642,19 +664,20 @@ def report_s3(run_dir: str, args, store, rates, traffic, ratio, memory: str) -> 
         per_sample = statistics.median(t["requests"] / t["samples"] for t in traffic[name])
         store_cpu = statistics.median(t["store_cpu"] for t in traffic[name])
         per_request = statistics.median(t["store_cpu"] * 1000 / max(t["requests"], 1) for t in traffic[name])
-        print(f"  {label:<31} {statistics.median(rates[name]):9.1f} {ratio(name, key):12.2f} {read[key]:21.3f} "
-              f"{per_sample:17.3f} {store_cpu:19.3f} ({per_request:.1f})")
+        print(f"  {label:<31} {statistics.median(rates[name]):9.1f} {statistics.median(beside[name]):12.2f} "
+              f"{read[key]:21.3f} {per_sample:17.3f} {store_cpu:19.3f} ({per_request:.1f})")
     print("  (store CPU: moto's process, on the same cores as the loaders, where a cloud store's is not theirs)")
 
-    def spread(a: str, b: str) -> str:
-        per_round = [x / y for x, y in zip(rates[a], rates[b], strict=True)]
-        return f"(rounds {min(per_round):.2f}–{max(per_round):.2f})"
+    def verdict_beside(name: str) -> str:
+        ratios = sorted(beside[name])
+        middle = statistics.median(ratios)
+        quartiles = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else [middle] * 3
+        return (f"{middle:.2f} {verdict(middle, 0.9)} (pairs {ratios[0]:.2f}–{ratios[-1]:.2f}, middle half "
+                f"{quartiles[0]:.2f}–{quartiles[2]:.2f})")
 
-    print(f"  Stream from S3 ÷ local, one process: {ratio('s3 stream', 'stream'):.2f} "
-          f"{verdict(ratio('s3 stream', 'stream'), 0.9)} {spread('s3 stream', 'stream')}")
-    print(f"  TorchStream from S3 ÷ local, 2 persistent workers, an epoch after the first (the cache emptied): "
-          f"{ratio('s3 torch2', 'torch2'):.2f} {verdict(ratio('s3 torch2', 'torch2'), 0.9)} "
-          f"{spread('s3 torch2', 'torch2')}")
+    print(f"  Stream from S3 ÷ local, one process: {verdict_beside('s3 stream')}")
+    print("  TorchStream from S3 ÷ local, 2 persistent workers, an epoch after the first (the cache emptied): "
+          f"{verdict_beside('s3 torch2')}")
     print(f"  the first epoch (workers forked, each making its S3 client; one run, not a median): TorchStream "
           f"{COLD['TorchStream S3'] / COLD['TorchStream local']:.2f}, webdataset "
           f"{COLD['webdataset S3'] / COLD['webdataset local']:.2f}")

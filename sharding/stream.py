@@ -312,6 +312,11 @@ class _Lookahead:
     def upcoming(self) -> list[int]:
         return list(self.live)[: self.window]
 
+    def first_shards(self) -> list[int]:
+        """Before any batch is taken: the first ``window`` shards, in order of first use (a planning pass)."""
+        self._fill()
+        return self.upcoming()
+
     def _fill(self) -> None:
         while not self.queue or (len(self.live) < self.window and self.queued < _LOOKAHEAD_SAMPLES):
             items = self._next_items()
@@ -537,8 +542,7 @@ class Stream:
         schedule = view.schedule()
         planned = ((b, view.positions(b)) for b in range(worker, len(view), num_workers))
         ahead = _Lookahead(planned, lambda p: view.rows_at(p, schedule), self.catalogue.shard, count)
-        ahead._fill()
-        shards = ahead.upcoming()
+        shards = ahead.first_shards()
         if not self.options.block_bytes:
             return shards[: self.options.prefetch]
         reach = np.cumsum(self._shard_bytes()[np.asarray(shards, np.int64)])

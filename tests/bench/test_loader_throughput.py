@@ -46,3 +46,12 @@ def test_each_s3_loader_runs_beside_its_local_one_and_the_pair_alternates():
     assert round_order(names, 1) == ["floor", "s3 wds", "wds", "s3 stream", "stream", "stream decode", "s3 torch2",
                                      "torch2"]
     assert round_order(["floor", "stream"], 3) == ["floor", "stream"]  # a local-only run
+
+
+def test_several_pairs_a_round_alternate_which_goes_first_and_the_next_round_starts_the_other_way():
+    names = ["floor", "wds", "stream", "s3 wds", "s3 stream"]
+    assert round_order(names, 0, {"stream": 3}) == ["floor", "wds", "s3 wds", "stream", "s3 stream", "s3 stream",
+                                                    "stream", "stream", "s3 stream"]
+    assert round_order(names, 1, {"stream": 3}) == ["floor", "s3 wds", "wds", "s3 stream", "stream", "stream",
+                                                    "s3 stream", "s3 stream", "stream"]
+    assert round_order(names, 0, {"stream": 1}) == round_order(names, 0)
