@@ -556,12 +556,12 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
           "scale, the window holds a small part of the corpus, where the default 32 would hold all of this one "
           "and workers that prefetch into the next epoch would never fetch a shard again)")
     measures = loaders(run_dir, work, store, memory, order)
-    pairs = {  # (the baseline's samples, the measured loader's), made anew each round
+    in_turn_pairs = {  # (the baseline's samples, the measured loader's), made anew each round
         "no crop": (lambda: floor_samples(run_dir), lambda: stream_samples([run_dir], augment=None, **order)),
         "crop": (lambda: floor_samples(run_dir, crop=True), lambda: stream_samples([run_dir], **order)),
         "check": (lambda: stream_samples([run_dir], verify=False, **order), lambda: stream_samples([run_dir], **order)),
     }
-    in_turns = {name: [] for name in pairs}
+    in_turns = {name: [] for name in in_turn_pairs}
     rates = {name: [] for name in measures}  # per round: the median of its measures
     cpu_rates = {name: [] for name in measures}
     beside = {name: [] for name in measures if name.startswith("s3 ")}  # s3 X ÷ X, a ratio per pair
@@ -585,7 +585,7 @@ def report(run_dir: str, small: str, args, work: str, store) -> None:
         for name in beside:
             remote, local = this_round[name][0], this_round[name[3:]][0]
             beside[name] += [x / y for x, y in zip(remote, local, strict=True)]
-        for name, (baseline, measured) in pairs.items():
+        for name, (baseline, measured) in in_turn_pairs.items():
             in_turns[name].append(paired_ratio(baseline(), measured()))
 
     def rate(name):

@@ -328,7 +328,7 @@ class ShardReader:
         self._pool: ThreadPoolExecutor | None = None
         self._cache: ShardCache | None = None
         # what `want` last did nothing more to: (its shards, `_changes` then). A fetch ending, or a shard leaving
-        # `_pending` elsewhere, adds to ``_changes``, so the next call with the same shards looks again.
+        # `_pending` elsewhere, adds to ``_changes`` (`_changed`), so the next call with the same shards looks again.
         self._settled: tuple[list[int], int] | None = None
         self._changes = 0
 
@@ -398,7 +398,7 @@ class ShardReader:
         future = self._pending.pop(shard, None)
         if future is None:
             return None
-        self._changes += 1
+        self._changed()
         if not future.done():
             started = time.perf_counter()
             concurrent.futures.wait([future])
@@ -456,7 +456,14 @@ class ShardReader:
         self._settled = (shards, changes)
 
     def _fetch_ended(self, _: Future) -> None:
-        self._changes += 1  # (a prefetch thread) ``want`` looks again: room to fetch more, or a result to take
+        self._changed()  # (a prefetch thread) ``want`` looks again: room to fetch more, or a result to take
+
+    def _changed(self) -> None:
+        """Count a change `want` must look at. Prefetch threads and the reading thread both count, so under a lock:
+        ``+=`` is a read and a write, and an increment lost between them could leave the count at the value `want`
+        settled on, hiding a fetch that ended."""
+        with self._stats_lock:
+            self._changes += 1
 
     def _threads(self) -> ThreadPoolExecutor:
         if self._pool is None:
@@ -546,7 +553,7 @@ class ShardReader:
         self.want(shards)
         for shard in [s for s in self._pending if s not in shards]:
             _close_result(self._pending.pop(shard), wait=True)
-            self._changes += 1
+            self._changed()
 
     def release(self) -> None:
         """Close every shard descriptor (the cache keeps the files)."""
